@@ -54,7 +54,7 @@ class RevpConfig:
     pixel, with the same collision rule between overlapping squares.
     """
 
-    range_max_m: float = 120.0
+    range_max_m: float = 150.0  # the synthetic world and the runtime report objects out to 150 m
     elevation_limit_deg: float = 30.0
     velocity_limit_mps: float = 20.0
     power_min_db: float = 0.0
