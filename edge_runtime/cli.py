@@ -1,37 +1,27 @@
-"""`usv-edge`: what runs on the vessel.
-
-Each command lives beside the code it drives and registers itself here.
-"""
+"""`usv-edge`: what runs on the vessel. Each command lives beside the code it drives."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 
-from edge_runtime import __version__
 from edge_runtime import run as run_command
+from edge_runtime.cli_support import build_parser as build_command_parser
+from edge_runtime.cli_support import run_parsed
 
 COMMANDS = (run_command,)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="usv-edge",
-        description="USV perception runtime: camera + 4D radar fused by ASY-VRNet, published over "
-        "zenoh and MAVLink.",
-        epilog="Run `usv-edge COMMAND --help` for the options of a command.",
+def build_parser():
+    return build_command_parser(
+        "usv-edge",
+        "USV perception runtime: camera + 4D radar fused by ASY-VRNet, published over zenoh and MAVLink.",
+        COMMANDS,
     )
-    parser.add_argument("--version", action="version", version=f"usv-edge {__version__}")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in COMMANDS:
-        module.register(commands)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.handler(args) or 0)
+    return run_parsed(build_parser(), argv)
 
 
 if __name__ == "__main__":

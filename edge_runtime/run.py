@@ -12,6 +12,7 @@ from collections import Counter
 
 import numpy as np
 
+from edge_runtime.cli_support import parse_wh
 from edge_runtime.waterscenes.schema import DETECTION_CLASSES
 
 
@@ -26,19 +27,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--duration", type=float, default=3.0, help="seconds of sensor time to run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
-    parser.add_argument("--size", type=parse_size, default="640x360", help="camera image size WxH")
+    parser.add_argument("--size", type=parse_wh, default="640x360", help="camera image size WxH")
     parser.set_defaults(handler=run)
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' -> (width, height), with a message that shows the expected form."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size {text!r} is not WxH, for example 640x360") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"size {text!r} must be positive, for example 640x360")
-    return w, h
 
 
 def run(args: argparse.Namespace) -> int:
