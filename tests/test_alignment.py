@@ -7,8 +7,6 @@ like the image, so the mask check does."""
 
 from __future__ import annotations
 
-import importlib
-
 import numpy as np
 import pytest
 
@@ -17,14 +15,12 @@ from edge_runtime.preprocess.projection import radar_pixels
 from edge_runtime.preprocess.revp import RevpConfig, revp_map
 from edge_runtime.waterscenes.schema import DETECTION_CLASSES, SEMANTIC_CLASSES
 
-synth = importlib.import_module("edge_runtime.synth")
-if not hasattr(synth, "SyntheticWorld"):
-    pytest.skip("edge_runtime.synth does not export SyntheticWorld yet", allow_module_level=True)
+from edge_runtime.synth.world import SynthConfig, SyntheticWorld
 
 
 @pytest.mark.parametrize("dst", [(320, 320), (640, 384)])
 def test_object_returns_land_inside_their_letterboxed_box(dst: tuple[int, int]) -> None:
-    world = synth.SyntheticWorld(synth.SynthConfig(width=640, height=360, seed=3))
+    world = SyntheticWorld(SynthConfig(width=640, height=360, seed=3))
     checked = 0
     for i in range(4):
         sample = world.frame(i)
@@ -49,7 +45,7 @@ def test_object_returns_land_inside_their_letterboxed_box(dst: tuple[int, int]) 
 
 
 def test_object_returns_land_on_their_class_in_the_letterboxed_mask() -> None:
-    world = synth.SyntheticWorld(synth.SynthConfig(width=640, height=360, seed=5))
+    world = SyntheticWorld(SynthConfig(width=640, height=360, seed=5))
     hits, total = 0, 0
     for i in range(4):
         sample = world.frame(i)
@@ -66,7 +62,6 @@ def test_object_returns_land_on_their_class_in_the_letterboxed_mask() -> None:
             semantic_class = SEMANTIC_CLASSES.index(DETECTION_CLASSES[int(point["label"][0])])
             total += 1
             hits += bool((mask[y : y + 3, x : x + 3] == semantic_class).any())
-    if total == 0:
-        pytest.skip("the synthetic world gave no semantic masks or no object returns in the image")
+    assert total >= 20, f"only {total} object returns with semantic masks: the check would prove nothing"
     # occlusion may put a return of a far object on a nearer one: most, not all, must hit
     assert hits >= 0.8 * total, f"only {hits} of {total} object returns lie on their class in the mask"
