@@ -45,23 +45,3 @@ def test_training_commands_registered() -> None:
     paths = command_paths(train_cli.build_parser())
     for expected in [("dataset", "check"), ("synth",), ("model", "summary")]:
         assert expected in paths
-
-
-def test_usev_edge_run_reports_both_sensors() -> None:
-    result = subprocess.run(
-        [str(BIN / "usv-edge"), "run", "--duration", "1.2", "--size", "320x180"],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert result.returncode == 0, result.stderr
-    summary = next(line for line in result.stdout.splitlines() if line.startswith("summary:"))
-    camera = int(summary.split("summary: ")[1].split(" camera")[0])
-    radar = int(summary.split("), ")[1].split(" radar")[0])
-    # 1.2 s of sensor time: the camera runs at 30 Hz, the radar at 10-20 Hz
-    assert 30 <= camera <= 40, summary
-    assert 10 <= radar <= 26, summary
-
-
-def test_bad_size_is_explained() -> None:
-    result = subprocess.run([str(BIN / "usv-edge"), "run", "--size", "big"], capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0
-    assert "WxH" in result.stderr

@@ -1,0 +1,414 @@
+"""The runtime configuration: TOML in, typed frozen dataclasses out, every mistake named.
+
+``load_config(path)`` lays the file over the embedded default (``edge_runtime/config/default.toml``,
+the single place default values live), so a file only states what differs. Unknown keys, wrong
+types and out-of-range values are ``ConfigError``s that name the file and the dotted field, e.g.
+``vessel.toml: perception.threads: expected an integer >= 1, got "two"``. Relative paths in a file
+are taken relative to that file's folder, so a config and its model can travel together.
+
+The result is plain picklable data: the supervisor hands it to every spawned process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import re
+import tomllib
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+DEFAULT_CONFIG = Path(__file__).parent / "config" / "default.toml"
+DEFAULT_ORIGIN = "<embedded default>"
+BUNDLED_MODEL = Path(__file__).parent / "models" / "asy-vrnet-nano-synthetic.onnx"
+COMBINED_DRIVERS = ("sim", "replay")  # one source delivers camera and radar together
+
+
+class ConfigError(ValueError):
+    """A configuration mistake; the message names the file and the dotted field."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """A constraint on a value, and how to say what was expected when it fails."""
+
+    expect: str
+    valid: Callable[[Any], bool]
+
+
+def at_least(low: float, word: str = "a number") -> Check:
+    return Check(f"{word} >= {low:g}", lambda v: v >= low)
+
+
+def above(low: float) -> Check:
+    return Check(f"a number > {low:g}", lambda v: v > low)
+
+
+def between(low: float, high: float, word: str = "a number") -> Check:
+    return Check(f"{word} from {low:g} to {high:g}", lambda v: low <= v <= high)
+
+
+def one_of(*choices: str) -> Check:
+    return Check("one of " + ", ".join(f'"{c}"' for c in choices), lambda v: v in choices)
+
+
+def one_of_ints(*choices: int) -> Check:
+    return Check("one of " + ", ".join(str(c) for c in choices), lambda v: v in choices)
+
+
+NAME = Check("a name of letters, digits, '_' or '-'", lambda v: re.fullmatch(r"[A-Za-z0-9_-]+", v) is not None)
+ENDPOINTS = Check('a list of zenoh endpoints such as "tcp/127.0.0.1:7447"',
+                  lambda v: all(re.fullmatch(r"[a-z0-9]+/\S+", e) for e in v))
+PATH = Check("a file or folder path (relative paths start at the config file's folder)", lambda v: True)
+POSITIVE = above(0)
+COUNT = at_least(1, "an integer")
+PORT = between(1, 65535, "an integer")
+MAV_ID = between(1, 255, "an integer")
+
+Positive = Annotated[float, POSITIVE]
+PathText = Annotated[str, PATH]
+
+
+@dataclass(frozen=True)
+class VesselConfig:
+    name: Annotated[str, NAME]
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    mode: Annotated[str, one_of("peer", "client", "router")]
+    listen: Annotated[tuple[str, ...], ENDPOINTS]
+    connect: Annotated[tuple[str, ...], ENDPOINTS]
+    multicast_scouting: bool
+    prefix: str  # "" = usv/<vessel>/perception (filled in at load)
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """The synthetic world, live (camera and radar from one source)."""
+
+    seed: Annotated[int, at_least(0, "an integer")]
+    conditions: tuple[str, ...]  # names of edge_runtime.synth.conditions; [] = the natural mix
+    camera_hz: Positive
+    radar_hz: Positive
+    scene: Annotated[int, at_least(0, "an integer")]
+    scene_s: Positive  # one scene lasts this long, then the next scene starts
+    max_objects: Annotated[int, between(0, 251, "an integer")]
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """A WaterScenes-layout folder played back, camera and radar together."""
+
+    path: PathText
+    rate_hz: Annotated[float, at_least(0)]  # 0 = at the recorded timestamps (scaled by speed)
+    speed: Positive
+    loop: bool
+    max_gap_s: Positive  # longer pauses in the recording are shortened to this
+
+
+@dataclass(frozen=True)
+class OpenCVOptions:
+    source: str  # V4L2 index ("0") or device path, video file, RTSP/HTTP URL, or a GStreamer pipeline
+    backend: Annotated[str, one_of("auto", "v4l2", "gstreamer", "ffmpeg")]
+    fps: Annotated[float, at_least(0)]  # 0 = what the device gives
+    buffer_size: Annotated[int, COUNT]
+    loop: bool  # a video file starts again at its end
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    driver: Annotated[str, one_of("sim", "replay", "opencv", "none")]
+    width: Annotated[int, at_least(16, "an integer")]  # frames are delivered at this size
+    height: Annotated[int, at_least(16, "an integer")]
+    hfov_deg: Annotated[float, between(1, 179)]
+    height_m: Positive  # above the water
+    pitch_deg: Annotated[float, between(-45, 45)]  # positive = looking down
+    calib: PathText  # "" = from the driver (sim rig, replay calib files); else a WaterScenes calib txt
+    sim: SimOptions
+    replay: ReplayOptions
+    opencv: OpenCVOptions
+
+
+@dataclass(frozen=True)
+class RadarCsvOptions:
+    path: PathText  # a WaterScenes root (its radar/ is used) or the folder of CSVs itself
+    speed: Positive
+    loop: bool
+    max_gap_s: Positive  # longer pauses in the recording are shortened to this
+
+
+@dataclass(frozen=True)
+class TiMmwaveOptions:
+    """The out-of-box demo's data UART; the sensor must already be configured (sensorStart)."""
+
+    port: str  # device path, or a pyserial URL such as socket://host:port
+    baud: Annotated[int, COUNT]
+    silence_timeout_s: Positive  # no valid frame for this long = radar lost (reopened)
+
+
+@dataclass(frozen=True)
+class Ars548Options:
+    address: str  # multicast group of the detection lists, or a unicast address to bind
+    port: Annotated[int, PORT]
+    interface: str  # local address of the NIC facing the radar
+    silence_timeout_s: Positive
+
+
+@dataclass(frozen=True)
+class RadarConfig:
+    driver: Annotated[str, one_of("sim", "replay", "radar_csv", "ti_mmwave", "ars548", "none")]
+    max_points: Annotated[int, COUNT]  # per frame; more are dropped and counted
+    radar_csv: RadarCsvOptions
+    ti_mmwave: TiMmwaveOptions
+    ars548: Ars548Options
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    model: PathText  # "" = the bundled model
+    providers: tuple[str, ...]
+    threads: Annotated[int, COUNT]
+    radar_window_s: Positive
+    conf_threshold: Annotated[float, between(0, 1)]
+    iou_threshold: Annotated[float, between(0, 1)]
+    # What the model must be; a model whose metadata differs is refused. Empty / 0 = take the model's.
+    classes: tuple[str, ...]
+    radar_frames: Annotated[int, one_of_ints(0, 1, 3, 5)]
+    input_width: Annotated[int, at_least(0, "an integer")]
+    input_height: Annotated[int, at_least(0, "an integer")]
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    cell_m: Positive
+    ahead_m: Positive
+    side_m: Positive
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    preview_hz: Annotated[float, at_least(0)]  # 0 = no preview
+    preview_width: Annotated[int, at_least(16, "an integer")]
+    status_hz: Positive
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    enabled: bool
+    url: str
+    source_system: Annotated[int, MAV_ID]
+    source_component: Annotated[int, MAV_ID]
+    rate_hz: Positive
+    hfov_deg: Annotated[float, between(0, 360)]  # 0 = the camera's hfov_deg
+    yaw_deg: float
+    sectors: Annotated[int, between(1, 72, "an integer")]
+    min_distance_m: Annotated[float, at_least(0)]  # blind zone: nearer cells are neither obstacle nor unknown
+    max_distance_m: Positive
+    stale_ms: Annotated[int, COUNT]
+    signing_key_file: PathText
+    obstacle_3d: bool
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    restart_backoff_s: Positive
+    max_backoff_s: Positive
+    heartbeat_timeout_s: Positive
+    startup_timeout_s: Positive  # a process's first heartbeat may take this long (model loading)
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    vessel: VesselConfig
+    zenoh: ZenohConfig
+    camera: CameraConfig
+    radar: RadarConfig
+    perception: PerceptionConfig
+    grid: GridConfig
+    outputs: OutputsConfig
+    mavlink: MavlinkConfig
+    supervisor: SupervisorConfig
+    origin: str = DEFAULT_ORIGIN  # the file it came from, for messages; not a TOML key
+
+    def model_path(self) -> Path:
+        """The ONNX model to run: ``[perception] model``, or the bundled one when that is empty."""
+        return Path(self.perception.model) if self.perception.model else BUNDLED_MODEL
+
+
+# --- loading --------------------------------------------------------------------------------
+
+
+def load_config(path: Path | str | None = None) -> RuntimeConfig:
+    """The configuration of ``path`` laid over the embedded default; None = the default alone."""
+    if path is None:
+        return config_from_toml("", DEFAULT_ORIGIN)
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read: {error}") from None
+    return config_from_toml(text, str(path), base_dir=path.resolve().parent)
+
+
+def config_from_toml(text: str, origin: str = "<string>", base_dir: Path | None = None) -> RuntimeConfig:
+    """Parse TOML text (as a file at ``origin`` would be) over the embedded default."""
+    defaults = _parse(DEFAULT_CONFIG.read_text(encoding="utf-8"), DEFAULT_ORIGIN)
+    values = _parse(text, origin)
+    builder = _Builder(origin, base_dir)
+    merged = builder.merge(defaults, values, RuntimeConfig, "")
+    config = builder.build(RuntimeConfig, merged, "")
+    config = dataclasses.replace(config, origin=origin)
+    _check_combinations(config, origin)
+    if not config.zenoh.prefix:
+        config = dataclasses.replace(
+            config, zenoh=dataclasses.replace(config.zenoh, prefix=f"usv/{config.vessel.name}/perception"))
+    return config
+
+
+def _parse(text: str, origin: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{origin}: not valid TOML: {error}") from None
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, dict):
+        return "a table"
+    try:
+        return json.dumps(value)
+    except TypeError:
+        return repr(value)
+
+
+TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+class _Builder:
+    """Walks the dataclasses with the TOML tables, checking as it goes."""
+
+    def __init__(self, origin: str, base_dir: Path | None) -> None:
+        self.origin = origin
+        self.base_dir = base_dir
+
+    def error(self, dotted: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.origin}: {dotted}: {message}")
+
+    def merge(self, defaults: dict, values: dict, cls: type, prefix: str) -> dict:
+        """``values`` over ``defaults``; a key the dataclass does not know is an error."""
+        hints = typing.get_type_hints(cls, include_extras=True)
+        known = [f.name for f in dataclasses.fields(cls) if f.name != "origin"]
+        merged = dict(defaults)
+        for key, value in values.items():
+            dotted = f"{prefix}{key}"
+            if key not in known:
+                close = difflib.get_close_matches(key, known, n=1)
+                hint = f'did you mean "{close[0]}"? ' if close else ""
+                where = f"[{prefix[:-1]}]" if prefix else "the top level"
+                raise self.error(dotted, f"unknown key; {hint}valid keys of {where}: {', '.join(known)}")
+            kind = _strip(hints[key])
+            if dataclasses.is_dataclass(kind):
+                if not isinstance(value, dict):
+                    raise self.error(dotted, f"expected a table ([{dotted}]), got {_describe(value)}")
+                merged[key] = self.merge(defaults.get(key, {}), value, kind, dotted + ".")
+            else:
+                merged[key] = (value, True)  # (value, from this file): only the file's paths are relative to it
+        return merged
+
+    def build(self, cls: type, table: dict, prefix: str) -> Any:
+        hints = typing.get_type_hints(cls, include_extras=True)
+        values = {}
+        for item in dataclasses.fields(cls):
+            if item.name == "origin":
+                continue
+            dotted = f"{prefix}{item.name}"
+            if item.name not in table:
+                raise ConfigError(f"{DEFAULT_ORIGIN}: {dotted}: missing (the embedded default must state every key)")
+            raw = table[item.name]
+            kind = _strip(hints[item.name])
+            if dataclasses.is_dataclass(kind):
+                values[item.name] = self.build(kind, raw, dotted + ".")
+            else:
+                value, from_file = raw if isinstance(raw, tuple) else (raw, False)
+                values[item.name] = self.value(hints[item.name], value, dotted, from_file)
+        return cls(**values)
+
+    def value(self, hint: Any, value: Any, dotted: str, from_file: bool) -> Any:
+        check = next((m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Check)), None)
+        kind = _strip(hint)
+        expect = check.expect if check else _type_word(kind)
+        converted = _convert(kind, value)
+        if converted is None:
+            raise self.error(dotted, f"expected {expect}, got {_describe(value)}")
+        if check is not None and not check.valid(converted):
+            raise self.error(dotted, f"expected {expect}, got {_describe(value)}")
+        if check is PATH and converted and from_file and self.base_dir is not None:
+            converted = str(self.base_dir / Path(converted).expanduser())
+        return converted
+
+
+def _strip(hint: Any) -> Any:
+    return typing.get_args(hint)[0] if typing.get_origin(hint) is Annotated else hint
+
+
+def _type_word(kind: Any) -> str:
+    return "a list of strings" if typing.get_origin(kind) is tuple else TYPE_WORDS[kind]
+
+
+def _convert(kind: Any, value: Any) -> Any:
+    """The value as ``kind``, or None when it is not one (TOML integers are fine as floats)."""
+    if typing.get_origin(kind) is tuple:
+        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+        return tuple(value) if ok else None
+    if kind is bool:
+        return value if isinstance(value, bool) else None
+    if kind is int:
+        return value if isinstance(value, int) and not isinstance(value, bool) else None
+    if kind is float:
+        return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+    if kind is str:
+        return value if isinstance(value, str) else None
+    raise TypeError(f"no TOML conversion for {kind}")  # a field type this module does not handle
+
+
+def _check_combinations(config: RuntimeConfig, origin: str) -> None:
+    """Rules that span fields: each error names the field to change."""
+    camera, radar = config.camera.driver, config.radar.driver
+
+    def fail(dotted: str, message: str) -> None:
+        raise ConfigError(f"{origin}: {dotted}: {message}")
+
+    if camera in COMBINED_DRIVERS and radar not in (camera, "none"):
+        fail("radar.driver", f'camera.driver = "{camera}" delivers radar too; set radar.driver = "{camera}" '
+             f'(or "none" for camera only), got "{radar}"')
+    if radar in COMBINED_DRIVERS and camera != radar:
+        fail("radar.driver", f'"{radar}" radar comes with the {radar} camera; set camera.driver = "{radar}" too, '
+             f'got "{camera}"')
+    if camera == "replay" and not config.camera.replay.path:
+        fail("camera.replay.path", 'required by camera.driver = "replay": the WaterScenes folder to play')
+    if radar == "radar_csv" and not config.radar.radar_csv.path:
+        fail("radar.radar_csv.path", 'required by radar.driver = "radar_csv": the folder holding radar/*.csv')
+    if camera == "sim" and config.camera.sim.conditions:
+        from edge_runtime.synth.conditions import parse_condition_names
+
+        try:
+            parse_condition_names(config.camera.sim.conditions)
+        except ValueError as error:
+            fail("camera.sim.conditions", str(error))
+    supervisor = config.supervisor
+    if supervisor.max_backoff_s < supervisor.restart_backoff_s:
+        fail("supervisor.max_backoff_s", f"must be >= supervisor.restart_backoff_s ({supervisor.restart_backoff_s:g})"
+             f", got {supervisor.max_backoff_s:g}")
+
+
+def as_dict(config: RuntimeConfig) -> dict[str, Any]:
+    """Plain dict of the configuration (for the config queryable and the logs)."""
+    return dataclasses.asdict(config)
+

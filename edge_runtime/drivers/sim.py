@@ -1,0 +1,97 @@
+"""The ``sim`` driver: the synthetic world live, camera and radar from one source, paced in real
+time by the world's own event timestamps.
+
+The world is built from the ``[camera]`` section (size, field of view, height, pitch), so the
+calibration it exposes (``calibration``) is the one perception must use, and the configured
+mounting agrees with it by construction. Scenes run ``scene_s`` seconds each, then the next scene
+starts. An event is rendered while the previous one waits for its due time; when rendering
+cannot keep up, the clock is re-anchored (counted as ``late_resyncs``) instead of falling
+further and further behind, and the frame is stamped when it really became available.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+from edge_runtime.config import CameraConfig
+from edge_runtime.drivers.base import SensorReading
+from edge_runtime.synth.world import SensorEvent, SynthConfig, SyntheticWorld
+from edge_runtime.waterscenes.schema import Calibration
+
+
+def world_for(section: CameraConfig) -> SyntheticWorld:
+    """The synthetic world a ``[camera]`` section describes (also for tests and benchmarks)."""
+    options = section.sim
+    return SyntheticWorld(SynthConfig(
+        width=section.width, height=section.height, seed=options.seed,
+        conditions=tuple(options.conditions) or None, camera_hz=options.camera_hz, radar_hz=options.radar_hz,
+        hfov_deg=section.hfov_deg, camera_height_m=section.height_m, camera_pitch_deg=section.pitch_deg,
+        max_objects=options.max_objects,
+    ))
+
+
+class SimSource:
+    """Source (contract 2) over ``SyntheticWorld.sequence``."""
+
+    def __init__(self, section: CameraConfig) -> None:
+        self.options = section.sim
+        self.world = world_for(section)
+        self.calibration: Calibration = self.world.calib
+        self.counters: dict[str, int] = {"late_resyncs": 0, "scenes": 0}
+        self.name = f"scene {self.options.scene}"
+        self._late_ns = int(1e9 / min(self.options.camera_hz, self.options.radar_hz))
+        self._scene = self.options.scene
+        self._events: Iterator[SensorEvent] | None = None
+        self._pending: SensorEvent | None = None
+        self._first_timestamp = 0.0
+        self._anchor_ns = 0
+
+    def open(self) -> None:
+        self._scene = self.options.scene
+        self._start_scene()
+
+    def _start_scene(self) -> None:
+        self._events = self.world.sequence(self.options.scene_s, scene=self._scene)
+        self._pending = None
+        self._first_timestamp = None
+        self.name = f"scene {self._scene}"
+        self.counters["scenes"] += 1
+
+    def _next_event(self) -> SensorEvent:
+        while True:
+            try:
+                event = next(self._events)
+            except StopIteration:
+                self._scene += 1
+                self._start_scene()
+                continue
+            if self._first_timestamp is None:
+                self._first_timestamp = event.timestamp
+                self._anchor_ns = time.monotonic_ns()
+            return event
+
+    def read(self, timeout_s: float) -> list[SensorReading]:
+        if self._events is None:
+            raise RuntimeError("SimSource.read before open")  # a programming error, not a lost device
+        if self._pending is None:
+            self._pending = self._next_event()
+        event = self._pending
+        due_ns = self._anchor_ns + int((event.timestamp - self._first_timestamp) * 1e9)
+        now_ns = time.monotonic_ns()
+        if due_ns > now_ns + timeout_s * 1e9:
+            time.sleep(timeout_s)
+            return []
+        if due_ns > now_ns:
+            time.sleep((due_ns - now_ns) / 1e9)
+        elif now_ns - due_ns > self._late_ns:
+            self._anchor_ns += now_ns - due_ns
+            due_ns = now_ns
+            self.counters["late_resyncs"] += 1
+        self._pending = None
+        data = event.image if event.kind == "camera" else event.radar
+        return [SensorReading(event.kind, due_ns, data)]
+
+    def close(self) -> None:
+        self._events = None
+        self._pending = None

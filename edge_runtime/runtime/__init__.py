@@ -1,0 +1,1 @@
+"""The multi-process runtime: process table, supervisor, shared-memory rings, health, lifecycle."""

@@ -1,0 +1,220 @@
+"""Per-process health: each process publishes a small JSON dict into its ``health-<name>`` ring.
+
+The supervisor reads them to find stuck processes (no beat for longer than the heartbeat
+timeout), the publisher turns them into the 1 Hz status message, the bridge and ``usv-edge run``
+read them too. A record is only refreshed by the process's own main loop (``beat``), never by a
+helper thread, so a stuck loop shows as a stale record.
+
+Record: ``{"name", "pid", "state": "starting|ok|degraded|failed", "reason", "alive_mono_ns",
+"counters": {...}, "rates_hz": {...}, "latency_ms": {stage: {"p50", "p99"}}, "cpu_percent",
+"rss_mb"}``, plus an ``"extra"`` dict a process may fill (the supervisor puts its process table
+there). ``read_health`` adds ``"age_s"`` (seconds since the last beat).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_runtime.runtime.shm import LatestRing, ring_name
+from edge_runtime.runtime.stamps import Stamp
+
+STATES = ("starting", "ok", "degraded", "failed")
+PUBLISH_PERIOD_S = 0.25
+HEALTH_SLOT_BYTES = 64 * 1024
+RATE_WINDOW_S = 2.0
+LATENCY_WINDOW = 256  # samples per stage behind p50/p99
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
+
+log = logging.getLogger(__name__)
+
+
+def health_stream(name: str) -> str:
+    return f"health-{name}"
+
+
+def proc_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process from /proc/<pid>/stat (None if it is gone)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text(errors="replace")
+    except OSError:
+        return None
+    fields = text[text.rfind(")") + 2 :].split()  # the command name may hold spaces and ')'
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def proc_rss_mb(pid: int) -> float | None:
+    """Resident set size in MB from /proc/<pid>/statm (None if the process is gone)."""
+    try:
+        return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * PAGE_SIZE / 1e6
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class CpuMeter:
+    """CPU use of one process in percent of one core, averaged over spans of at least ``span_s``
+    (shorter spans are a handful of clock ticks: too coarse to mean anything)."""
+
+    def __init__(self, pid: int, span_s: float = 1.0) -> None:
+        self.pid = pid
+        self.span_s = span_s
+        self._last = (time.monotonic(), proc_cpu_seconds(pid) or 0.0)
+        self._percent: float | None = None
+
+    def percent(self) -> float | None:
+        """The latest average (None until one span has passed, or once the process is gone)."""
+        now = time.monotonic()
+        then, before = self._last
+        if now - then >= self.span_s:
+            cpu = proc_cpu_seconds(self.pid)
+            if cpu is None:
+                return None
+            self._last = (now, cpu)
+            self._percent = 100.0 * (cpu - before) / (now - then)
+        return self._percent
+
+
+def _rate(events: deque[int], now_ns: int) -> float:
+    """Events per second: from the spacing of the window's events while they keep coming (no
+    quantisation to 1/window), decaying as counts over the window once they stop."""
+    if len(events) < 2:
+        return len(events) / RATE_WINDOW_S
+    interval = (events[-1] - events[0]) / (len(events) - 1)
+    if interval > 0 and now_ns - events[-1] <= 2 * interval:
+        return 1e9 / interval
+    return len(events) / RATE_WINDOW_S
+
+
+class HealthReporter:
+    """What one process says about itself; call ``beat()`` from its main loop, as often as you like."""
+
+    def __init__(self, instance: str, name: str, *, period_s: float = PUBLISH_PERIOD_S) -> None:
+        self.name = name
+        self.state = "starting"
+        self.reason = ""
+        self.counters: dict[str, int] = {}
+        self.extra: dict[str, Any] = {}
+        self._period_ns = int(period_s * 1e9)
+        self._events: dict[str, deque[int]] = {}
+        self._latency: dict[str, deque[float]] = {}
+        self._cpu = CpuMeter(os.getpid())
+        self._seq = 0
+        self._last_publish_ns = 0
+        self._ring = LatestRing(ring_name(instance, health_stream(name)), HEALTH_SLOT_BYTES, 2, create=True)
+        self._seq = self._ring.last_seq + 1
+        self.publish()
+
+    def set_state(self, state: str, reason: str = "") -> None:
+        """``ok`` / ``degraded`` / ``failed`` with a reason a person can act on; published at once."""
+        if state not in STATES:
+            raise ValueError(f"health state must be one of {STATES}, got {state!r}")
+        changed = (state, reason) != (self.state, self.reason)
+        self.state, self.reason = state, reason
+        if changed:
+            if state in ("degraded", "failed"):
+                log.warning("%s: %s: %s", self.name, state, reason or "(no reason given)")
+            self.publish()
+
+    def count(self, counter: str, n: int = 1) -> None:
+        self.counters[counter] = self.counters.get(counter, 0) + n
+
+    def tick(self, rate: str) -> None:
+        """One event of a stream whose rate (Hz over the last two seconds) is reported."""
+        now = time.monotonic_ns()
+        events = self._events.setdefault(rate, deque())
+        events.append(now)
+        while events and now - events[0] > RATE_WINDOW_S * 1e9:
+            events.popleft()
+
+    def latency(self, stage: str, ms: float) -> None:
+        self._latency.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(float(ms))
+
+    def beat(self) -> None:
+        """Publish if the last record is older than the period (cheap to call every loop)."""
+        if time.monotonic_ns() - self._last_publish_ns >= self._period_ns:
+            self.publish()
+
+    def _rates(self, now_ns: int) -> dict[str, float]:
+        rates = {}
+        for rate, events in self._events.items():
+            while events and now_ns - events[0] > RATE_WINDOW_S * 1e9:
+                events.popleft()
+            rates[rate] = round(_rate(events, now_ns), 2)
+        return rates
+
+    def snapshot(self) -> dict[str, Any]:
+        now_ns = time.monotonic_ns()
+        return {
+            "name": self.name,
+            "pid": os.getpid(),
+            "state": self.state,
+            "reason": self.reason,
+            "alive_mono_ns": now_ns,
+            "counters": dict(self.counters),
+            "rates_hz": self._rates(now_ns),
+            "latency_ms": {
+                stage: {"p50": round(float(np.percentile(values, 50)), 3),
+                        "p99": round(float(np.percentile(values, 99)), 3)}
+                for stage, values in self._latency.items() if values
+            },
+            "cpu_percent": round(self._cpu.percent() or 0.0, 1),
+            "rss_mb": round(proc_rss_mb(os.getpid()) or 0.0, 1),
+            "extra": self.extra,
+        }
+
+    def publish(self) -> None:
+        record = self.snapshot()
+        payload = json.dumps(record, separators=(",", ":")).encode()
+        if len(payload) > HEALTH_SLOT_BYTES:  # an overgrown "extra" must not cost the heartbeat
+            record["extra"] = {"error": f"extra health data of {len(payload)} bytes left out"}
+            payload = json.dumps(record, separators=(",", ":")).encode()
+        self._ring.write(payload, Stamp.now(self._seq))
+        self._seq += 1
+        self._last_publish_ns = record["alive_mono_ns"]
+
+    def close(self) -> None:
+        self._ring.close()
+
+
+def read_health(instance: str, names: Iterable[str], stale_after_s: float | None = None) -> dict[str, dict | None]:
+    """Each process's latest health record (None: it never published, or its ring is unreadable).
+
+    With ``stale_after_s``, a record older than that is reported with state ``failed`` and a
+    reason saying how long the process has been silent (it is dead or stuck).
+    """
+    result: dict[str, dict | None] = {}
+    now_ns = time.monotonic_ns()
+    for name in names:
+        try:
+            with LatestRing(ring_name(instance, health_stream(name))) as ring:
+                record = ring.latest()
+        except (FileNotFoundError, ValueError):
+            result[name] = None
+            continue
+        health = _decode(name, record.payload) if record is not None else None
+        if health is not None:
+            health["age_s"] = round((now_ns - int(health.get("alive_mono_ns", 0))) / 1e9, 3)
+            if stale_after_s is not None and health["age_s"] > stale_after_s:
+                health["reason"] = (f"no heartbeat for {health['age_s']:.1f} s (last state {health.get('state')}"
+                                    + (f": {health['reason']}" if health.get("reason") else "") + ")")
+                health["state"] = "failed"
+        result[name] = health
+    return result
+
+
+def _decode(name: str, payload: bytes) -> dict | None:
+    try:
+        health = json.loads(payload)
+    except ValueError as error:
+        log.warning("health record of %s is not JSON (%s); ignored", name, error)
+        return None
+    return health if isinstance(health, dict) else None

@@ -1,0 +1,69 @@
+"""Start-up checks, before anything is spawned: a runtime that cannot work must not start half-way.
+
+A missing or corrupt model, a replay folder that is not there or a calibration file that does not
+parse would otherwise surface as a process crashing and being restarted forever; here they stop
+`usv-edge run` with one message that names the file, the field and how to fix it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from edge_runtime.config import BUNDLED_MODEL, RuntimeConfig
+from edge_runtime.model_metadata import MetadataError, ModelMetadata
+
+GET_A_MODEL = (
+    "export one with `usv-train export --weights CKPT --out model.onnx` (or, for plumbing only, random weights: "
+    "`usv-train export --untrained asy-vrnet-nano --out model.onnx`), then run `usv-edge run --model model.onnx` "
+    "or set [perception] model in the configuration"
+)
+
+
+class StartupError(RuntimeError):
+    """The runtime cannot start; the message says what to change."""
+
+
+def check_model(config: RuntimeConfig, from_option: bool = False) -> ModelMetadata:
+    """The model loads in onnxruntime with the configured providers and its metadata is complete.
+    ``from_option``: the path came from ``--model``, so that is what the message names."""
+    from edge_runtime.inference import ModelLoadError, create_session
+
+    path = config.model_path()
+    where = "--model" if from_option else f"{config.origin}: perception.model"
+    if not path.is_file():
+        if path == BUNDLED_MODEL:
+            raise StartupError(f"no model: the bundled demo model {path} is not installed; {GET_A_MODEL}")
+        raise StartupError(f"{where}: {path}: no such model file; {GET_A_MODEL}")
+    try:
+        session, metadata = create_session(path, providers=config.perception.providers, intra_op_threads=1)
+    except (ModelLoadError, MetadataError, ValueError, OSError) as error:
+        raise StartupError(f"{where}: {error}") from None
+    del session
+    return metadata
+
+
+def check_files(config: RuntimeConfig) -> None:
+    """Files and folders the configured drivers and outputs need."""
+    from edge_runtime.waterscenes.formats import FormatError, read_calib
+
+    needed: list[tuple[str, str, bool]] = []  # (dotted field, path, is a folder)
+    if config.camera.driver == "replay":
+        needed.append(("camera.replay.path", config.camera.replay.path, True))
+    if config.radar.driver == "radar_csv":
+        needed.append(("radar.radar_csv.path", config.radar.radar_csv.path, True))
+    if config.mavlink.enabled and config.mavlink.signing_key_file:
+        needed.append(("mavlink.signing_key_file", config.mavlink.signing_key_file, False))
+    for dotted, text, folder in needed:
+        path = Path(text)
+        if not (path.is_dir() if folder else path.is_file()):
+            raise StartupError(f"{config.origin}: {dotted}: {path}: no such {'folder' if folder else 'file'}")
+    if config.camera.calib:
+        try:
+            read_calib(config.camera.calib)
+        except FormatError as error:
+            raise StartupError(f"{config.origin}: camera.calib: {error}") from None
+
+
+def preflight(config: RuntimeConfig, model_from_option: bool = False) -> ModelMetadata:
+    check_files(config)
+    return check_model(config, model_from_option)

@@ -1,0 +1,97 @@
+"""`usv-edge run`: start-up refuses a bad configuration or model with a message naming the file and
+field (before spawning anything); the live status line reports what the processes publish."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from edge_runtime.cli import main as usv_edge
+from edge_runtime.config import config_from_toml
+from edge_runtime.runtime.processes import ProcessSpec
+from edge_runtime.runtime.shm import SHM_DIR
+from edge_runtime.runtime.supervisor import Supervisor
+from edge_runtime.run import status_line
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    code = usv_edge(["run", *argv])
+    return code, capsys.readouterr().err
+
+
+def test_bad_config_stops_start_up_naming_file_and_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    config = tmp_path / "boat.toml"
+    config.write_text('[perception]\nthreads = "two"\n')
+    code, err = run_cli(capsys, "--config", str(config))
+    assert code == 2
+    assert f'{config}: perception.threads: expected an integer >= 1, got "two"' in err
+    assert not list(SHM_DIR.glob("usv-usv_*"))  # nothing was started
+
+
+def test_missing_bundled_model_says_how_to_get_one(capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = run_cli(capsys, "--duration", "1")
+    assert code == 2
+    assert "asy-vrnet-nano-synthetic.onnx is not installed" in err and "usv-train export" in err
+
+
+def test_corrupt_model_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = tmp_path / "broken.onnx"
+    model.write_bytes(b"\x08\x07 this is not a protobuf model")
+    code, err = run_cli(capsys, "--model", str(model))
+    assert code == 2 and f"--model: {model}" in err and "cannot load" in err
+    code, err = run_cli(capsys, "--model", str(tmp_path / "absent.onnx"))
+    assert code == 2 and "absent.onnx: no such model file" in err
+
+
+def test_missing_replay_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    config = tmp_path / "replay.toml"
+    config.write_text('[camera]\ndriver = "replay"\n[radar]\ndriver = "replay"\n[camera.replay]\npath = "gone"\n')
+    code, err = run_cli(capsys, "--config", str(config))
+    assert code == 2 and f"{config}: camera.replay.path: {tmp_path / 'gone'}: no such folder" in err
+
+
+def test_help_teaches_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        usv_edge(["run", "--help"])
+    text = capsys.readouterr().out
+    assert "tcp/127.0.0.1:7447" in text and "udpout:127.0.0.1:14550" in text and "--model" in text
+
+
+def test_status_line_reports_rates_and_health() -> None:
+    config = config_from_toml('[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 10.0\nradar_hz = 5.0\n'
+                              '[supervisor]\nheartbeat_timeout_s = 1.0\n')
+    supervisor = Supervisor(config, f"test_{uuid.uuid4().hex[:10]}",
+                            [ProcessSpec("sensors", "edge_runtime.drivers.process:main", True, lambda c: True)])
+    supervisor.start()
+    try:
+        line = ""
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            supervisor.poll()
+            line = status_line(supervisor, 3)
+            if re.match(r"   3 s \| ok \| camera 1\d\.\d Hz", line):
+                break
+            time.sleep(0.2)
+        rates = re.match(r"   3 s \| ok \| camera (\S+) Hz radar (\S+) Hz \| ", line)
+        assert rates, line
+        assert float(rates[1]) == pytest.approx(10, abs=0.5) and float(rates[2]) == pytest.approx(5, abs=0.3)
+        assert line.endswith("drops 0 | restarts 0")
+        os.kill(supervisor.processes()["sensors"]["pid"], signal.SIGKILL)
+        time.sleep(1.5)  # past the heartbeat timeout: a silent critical process makes the runtime "failed"
+        assert status_line(supervisor, 4).startswith("   4 s | failed (sensors: no heartbeat for")
+    finally:
+        supervisor.stop()
+
+
+def test_usv_edge_run_is_the_console_script() -> None:
+    result = subprocess.run([sys.executable, "-m", "edge_runtime.cli", "run", "--duration", "0"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--duration must be positive" in result.stderr
