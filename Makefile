@@ -22,10 +22,19 @@ $(VENV)/.all-installed: $(VENV)/bin/python pyproject.toml constraints.txt
 install-runtime: $(VENV)/.runtime-installed
 install-all: $(VENV)/.all-installed
 
+# System tools the tests use: systemd-analyze checks the unit offline. Installed only when missing
+# and we are root (CI containers); otherwise a note, and tests/test_systemd_unit.py says what to do.
+$(VENV)/.system-deps: $(VENV)/bin/python
+	@if command -v systemd-analyze >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd; \
+	else echo "note: systemd-analyze is missing (install the systemd package) - the unit tests will say so"; fi
+	@if command -v systemd-analyze >/dev/null; then touch $@; fi
+
 run: install-runtime
 	$(VENV)/bin/usv-edge run
 
-test: install-all
+test: install-all $(VENV)/.system-deps
 	$(PY) -m pytest -q
 
 clean:

@@ -1,0 +1,149 @@
+"""The bridge's pure parts: link URLs, the signing key file, TIMESYNC, feed state, georeferencing."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge_runtime.config import config_from_toml
+from edge_runtime.mavlink.bridge import FeedState, feed_state, settings_from_config
+from edge_runtime.mavlink.geo import VesselPose, body_to_latlon, georeference_detections
+from edge_runtime.mavlink.link import mavlink, parse_link_url
+from edge_runtime.mavlink.signing import SigningKeyError, read_signing_key
+from edge_runtime.mavlink.timesync import TimeSync
+from edge_runtime.messages import (
+    FREE, Detection, DetectionsMsg, GridMsg, PerceptionFrame, TimeStamp, decode_detections, encode_detections,
+)
+
+
+@pytest.mark.parametrize(
+    "url,kind,device,baud",
+    [
+        ("udpout:127.0.0.1:14550", "udpout", "udpout:127.0.0.1:14550", 115200),
+        ("udpin:0.0.0.0:14550", "udpin", "udpin:0.0.0.0:14550", 115200),
+        ("tcp:192.168.1.2:5760", "tcp", "tcp:192.168.1.2:5760", 115200),
+        ("/dev/ttyUSB0,921600", "serial", "/dev/ttyUSB0", 921600),
+        ("/dev/serial/by-id/usb-ArduPilot", "serial", "/dev/serial/by-id/usb-ArduPilot", 115200),
+    ],
+)
+def test_link_urls_in_pymavlink_form(url: str, kind: str, device: str, baud: int) -> None:
+    link = parse_link_url(url)
+    assert (link.kind, link.device, link.baud) == (kind, device, baud)
+
+
+@pytest.mark.parametrize("url", ["udp:127.0.0.1", "tcp:host:70000", "/dev/ttyUSB0,fast", "ttyUSB0", ""])
+def test_bad_link_urls_name_the_field_and_the_forms(url: str) -> None:
+    with pytest.raises(ValueError, match=r"mavlink\.url.*udpout:HOST:PORT"):
+        parse_link_url(url)
+
+
+def test_signing_key_raw_or_hex(tmp_path: Path) -> None:
+    raw, hexed = tmp_path / "raw.key", tmp_path / "hex.key"
+    raw.write_bytes(bytes(range(32)))
+    hexed.write_text(bytes(range(32)).hex().upper() + "\n")
+    for path in (raw, hexed):
+        path.chmod(0o600)
+        assert read_signing_key(path) == bytes(range(32))
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o644, 0o660])
+def test_signing_key_readable_by_others_is_refused_with_chmod_600(tmp_path: Path, mode: int) -> None:
+    path = tmp_path / "signing.key"
+    path.write_bytes(bytes(32))
+    path.chmod(mode)
+    with pytest.raises(SigningKeyError, match=rf"mode {mode:04o}.*chmod 600 {path}"):
+        read_signing_key(path)
+
+
+@pytest.mark.parametrize("content,words", [(b"short", "holds 5 bytes"), (b"zz" * 32, "holds 64 bytes")])
+def test_signing_key_of_the_wrong_size_says_how_to_make_one(tmp_path: Path, content: bytes, words: str) -> None:
+    path = tmp_path / "signing.key"
+    path.write_bytes(content)
+    path.chmod(0o600)
+    with pytest.raises(SigningKeyError, match=rf"{words}.*head -c 32 /dev/urandom"):
+        read_signing_key(path)
+
+
+def test_missing_signing_key_names_the_field(tmp_path: Path) -> None:
+    with pytest.raises(SigningKeyError, match=r"mavlink\.signing_key_file.*no such file"):
+        read_signing_key(tmp_path / "nope.key")
+
+
+def test_settings_resolve_the_camera_hfov_and_refuse_bad_layouts() -> None:
+    settings = settings_from_config(config_from_toml('[camera]\nhfov_deg = 64.0\n[mavlink]\nhfov_deg = 0.0\n'))
+    assert settings.layout.hfov_deg == 64.0 and settings.signing_key is None
+    assert settings.link.kind == "udpout"
+    with pytest.raises(ValueError, match=r"vessel\.toml: \[mavlink\]: need 0 <= min_distance_m < max_distance_m"):
+        settings_from_config(config_from_toml("[mavlink]\nmin_distance_m = 50.0\nmax_distance_m = 40.0\n",
+                                              "vessel.toml"))
+
+
+def test_timesync_keeps_the_fastest_round_trip() -> None:
+    sync = TimeSync()
+    assert not sync.synced and sync.to_autopilot_ns(5) is None
+    offset = 3_000_000_000
+    slow = sync.request(1_000_000)
+    fast = sync.request(2_000_000)
+    # slow: 40 ms round trip, answered asymmetrically (+10 ms error); fast: 2 ms, exact
+    assert sync.answer(slow + 30_000_000 + offset, slow, slow + 40_000_000)
+    assert sync.answer(fast + 1_000_000 + offset, fast, fast + 2_000_000)
+    assert sync.offset_ns == offset and sync.rtt_ns == 2_000_000
+    assert sync.to_autopilot_ns(10) == 10 + offset
+    assert not sync.answer(123, 999, 1000)  # not a request of ours
+    late = sync.request(10_000_000)
+    assert not sync.answer(late + offset, late, late + 2_000_000_000)  # too slow to mean anything
+
+
+def frame(mono_ns: int, degraded: list[str]) -> PerceptionFrame:
+    stamp = TimeStamp(mono_ns, 0)
+    grid = GridMsg(0, stamp, 0.5, 0.0, 1.0, -0.5, 0.5, np.full((2, 2), FREE, np.uint8))
+    return PerceptionFrame(DetectionsMsg(0, stamp, 0, [], {}, degraded), grid)
+
+
+def test_feed_state_and_what_the_autopilot_is_told() -> None:
+    now = 10_000_000_000
+    assert feed_state(None, now, 300).system_status == mavlink.MAV_STATE_BOOT
+    ok = feed_state(frame(now - 100_000_000, []), now, 300)
+    assert ok == FeedState("ok") and ok.system_status == mavlink.MAV_STATE_ACTIVE
+    degraded = feed_state(frame(now - 100_000_000, ["radar_lost"]), now, 300)
+    assert degraded.level == "degraded" and degraded.system_status == mavlink.MAV_STATE_CRITICAL
+    assert degraded.statustext() == (mavlink.MAV_SEVERITY_WARNING, "usv-edge: degraded: radar_lost")
+    stale = feed_state(frame(now - 301_000_000, []), now, 300)
+    assert stale.level == "stale" and stale.system_status == mavlink.MAV_STATE_CRITICAL
+    assert stale == feed_state(frame(now - 900_000_000, []), now, 300), "one stale state, whatever the age"
+    severity, text = stale.statustext()
+    assert severity == mavlink.MAV_SEVERITY_CRITICAL and "feed stopped" in text and len(text) <= 50
+    long = FeedState("degraded", "camera_lost, radar_lost, and a very long reason besides").statustext()[1]
+    assert len(long) == 50
+
+
+def test_body_points_to_latitude_and_longitude() -> None:
+    north = VesselPose(0, lat_deg=52.0, lon_deg=4.0, heading_deg=0.0)
+    lat, lon = body_to_latlon(north, 100.0, 0.0)  # 100 m ahead, heading north
+    assert (lat - 52.0) * 111_320 == pytest.approx(100.0, rel=0.01) and lon == pytest.approx(4.0)
+    east = VesselPose(0, lat_deg=52.0, lon_deg=4.0, heading_deg=90.0)
+    lat, lon = body_to_latlon(east, 0.0, -50.0)  # 50 m to port while heading east = 50 m north
+    assert (lat - 52.0) * 111_320 == pytest.approx(50.0, rel=0.01)
+    assert lon == pytest.approx(4.0, abs=1e-9)
+    assert body_to_latlon(VesselPose(0, lat_deg=52.0, lon_deg=4.0), 1.0, 0.0) is None  # no heading
+
+
+def test_georeferenced_detections_keep_the_schema_and_add_the_pose() -> None:
+    ranged = Detection(4, "boat", 0.8, (1, 2, 3, 4), 20.0, 0.0, None, None, (20.0, 0.0), "water_plane")
+    unranged = Detection(3, "ship", 0.7, (1, 2, 3, 4))
+    payload = encode_detections(DetectionsMsg(5, TimeStamp(1, 2), 5, [], {"total": 9.0}, [], [ranged, unranged]))
+    pose = VesselPose(1_000, lat_deg=52.0, lon_deg=4.0, alt_m=0.5, heading_deg=0.0)
+    enriched = georeference_detections(payload, pose, now_ns=2_000)
+    message = json.loads(enriched)
+    assert message["vessel_pose"]["lat_deg"] == 52.0 and "mono_ns" not in message["vessel_pose"]
+    first, second = message["detections"]
+    assert (first["lat"] - 52.0) * 111_320 == pytest.approx(20.0, rel=0.01) and first["lon"] == pytest.approx(4.0)
+    assert second["lat"] is None and second["lon"] is None
+    assert decode_detections(enriched) == decode_detections(payload)  # older readers see the same message
+    stale = json.loads(georeference_detections(payload, pose, now_ns=1_000 + 3_000_000_000))
+    assert stale["vessel_pose"] is None and stale["detections"][0]["lat"] is None
+    assert math.isclose(json.loads(georeference_detections(payload, None, 0))["detections"][0]["range_m"], 20.0)
