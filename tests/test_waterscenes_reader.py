@@ -301,3 +301,15 @@ def test_writer_adds_to_an_existing_root(written: tuple[Path, list[Sample]]) -> 
     assert dataset.splits == {"train": ["00001"], "val": ["00010"], "test": ["00002"]}  # 00002 moved
     assert dataset.ids() == ["00001", "00002", "00010"]
     assert_same_frame(dataset.load("00001"), samples[2])
+
+
+def test_only_the_asked_masks_are_decoded(written: tuple[Path, list[Sample]]) -> None:
+    root, samples = written
+    scenes = WaterScenes(root)
+    full = scenes.load(samples[0].frame_id)
+    only_semantic = scenes.load(samples[0].frame_id, masks=("semantic",))
+    assert full.free_space is not None and full.waterline is not None
+    assert only_semantic.free_space is None and only_semantic.waterline is None
+    np.testing.assert_array_equal(only_semantic.semantic, full.semantic)
+    with pytest.raises(ValueError, match="unknown mask kind"):
+        scenes.load(samples[0].frame_id, masks=("lidar",))

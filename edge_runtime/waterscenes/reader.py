@@ -174,10 +174,18 @@ class WaterScenes:
             raise ValueError(f"radar_frames must be 1, 3 or 5 (the dataset's radar folders), got {radar_frames}")
         return formats.read_radar_csv(self._required(self.files(frame_id), RADAR_FIELDS[radar_frames]))
 
-    def load(self, frame_id: str, radar_frames: int = 1, with_image: bool = True) -> Sample:
+    def load(
+        self, frame_id: str, radar_frames: int = 1, with_image: bool = True,
+        masks: Sequence[str] = MASK_FIELDS,
+    ) -> Sample:
         """One frame. Boxes from YOLO, their difficult flags from the VOC xml when it lists the same
         classes; the xml alone when there is no YOLO file; no label file at all is no objects.
-        Without the image, ``image`` is a read-only zero view of the right size."""
+        Without the image, ``image`` is a read-only zero view of the right size. Only the mask
+        kinds named in ``masks`` are decoded (the others are None): decoding full-size masks is
+        most of a frame's load time, and training needs one of three."""
+        unknown = set(masks) - set(MASK_FIELDS)
+        if unknown:
+            raise ValueError(f"unknown mask kind(s) {sorted(unknown)}; choose from {MASK_FIELDS}")
         files = self.files(frame_id)
         image_path = self._required(files, "image")
         if with_image:
@@ -189,7 +197,9 @@ class WaterScenes:
         radar = formats.read_radar_csv(self._required(files, "radar"))
         accumulated = {radar_frames: self.load_radar(frame_id, radar_frames)} if radar_frames != 1 else {}
         boxes = self._boxes(files, size)
-        semantic, free_space, waterline = (self._mask(getattr(files, field), size, field) for field in MASK_FIELDS)
+        semantic, free_space, waterline = (
+            self._mask(getattr(files, field), size, field) if field in masks else None for field in MASK_FIELDS
+        )
         return Sample(
             frame_id=frame_id,
             image=image,

@@ -129,7 +129,10 @@ class WaterScenesDataset(Dataset):
 
     def _load(self, frame_id: str) -> Sample:
         try:
-            return self.scenes.load(frame_id, self.radar_frames)
+            sample = self.scenes.load(frame_id, self.radar_frames, masks=("semantic",))
+            if sample.semantic is None:  # free space stands in for an absent semantic mask
+                sample = self.scenes.load(frame_id, self.radar_frames, masks=("free_space",))
+            return sample
         except FormatError as error:  # same error type, with where it came from and how to find all
             raise FormatError(
                 error.path,
