@@ -39,6 +39,12 @@ def check_model(config: RuntimeConfig, from_option: bool = False) -> ModelMetada
     except (ModelLoadError, MetadataError, ValueError, OSError) as error:
         raise StartupError(f"{where}: {error}") from None
     del session
+    from edge_runtime.perception.process import ModelMismatch, check_model as check_against_config
+
+    try:  # classes, radar frames, input size pinned in [perception] must match the model's
+        check_against_config(metadata, config.perception, config.origin, str(path))
+    except ModelMismatch as error:
+        raise StartupError(str(error)) from None
     return metadata
 
 

@@ -1,0 +1,189 @@
+"""The publisher process over real zenoh on loopback: what the perception ring holds goes out
+byte for byte with the documented encodings, a preview, status, a liveliness token that vanishes
+on stop, the info queryable; a damaged record is counted and skipped. This test writes the rings
+and health a perception process would (real rings, real HealthReporter)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zenoh
+from test_perception_process import model_path, free_port, new_instance, runtime_config, specs, wait_until  # noqa: F401
+
+from edge_runtime import topics
+from edge_runtime.config import RuntimeConfig
+from edge_runtime.drivers.records import CameraFrame, camera_record_bytes, encode_camera
+from edge_runtime.messages import (
+    Detection, DetectionsMsg, TimeStamp, decode_detections, decode_grid, decode_info, decode_status,
+    encode_detections, encode_perception,
+)
+from edge_runtime.outputs.publisher import build_status
+from edge_runtime.outputs.zenoh_session import zenoh_config
+from edge_runtime.perception.grid import GridSpec
+from edge_runtime.perception.process import PERCEPTION_SLOTS, perception_slot_bytes
+from edge_runtime.runtime.health import HealthReporter, read_health
+from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
+from edge_runtime.runtime.stamps import Stamp
+from edge_runtime.runtime.supervisor import Supervisor
+
+
+@dataclass
+class RunningPublisher:
+    """A publisher process and the perception side played by the test."""
+
+    instance: str
+    port: int
+    config: RuntimeConfig
+    perception: LatestRing
+    camera: LatestRing
+    health: HealthReporter
+    seq: int = 0
+    written: dict[int, bytes] = field(default_factory=dict)
+
+    @property
+    def prefix(self) -> str:
+        return self.config.zenoh.prefix
+
+    def write(self, degraded: list[str] | None = None) -> DetectionsMsg:
+        """One camera frame and the perception record made of it."""
+        stamp = Stamp.now(self.seq)
+        image = np.full((self.config.camera.height, self.config.camera.width, 3), (90, 80, 60), np.uint8)
+        self.camera.write(encode_camera(CameraFrame(stamp, image, "test")), stamp)
+        detections = DetectionsMsg(
+            self.seq, TimeStamp(stamp.mono_ns, stamp.wall_ns), self.seq, [self.seq], {"total": 12.5}, degraded or [],
+            [Detection(4, "boat", 0.9, (100.0, 150.0, 220.0, 210.0), 31.5, -6.0, -1.0, 0.5, (31.33, -3.29), "radar", 7)],
+        )
+        cells = np.zeros((GridSpec().rows, GridSpec().cols), np.uint8)
+        cells[:, self.seq % 200] = 2
+        grid = GridSpec().message(self.seq, detections.stamp, cells)
+        self.perception.write(encode_perception(detections, grid), stamp)
+        self.written[self.seq] = encode_detections(detections)
+        self.health.tick("frames")
+        self.health.set_state("degraded" if degraded else "ok", ", ".join(degraded or []))
+        self.health.beat()
+        self.seq += 1
+        return detections
+
+    def write_garbage(self) -> None:
+        self.perception.write(b"\x05\x00\x00\x00junk!", Stamp.now(self.seq))
+        self.seq += 1
+
+
+@contextlib.contextmanager
+def running_publisher(model: Path) -> Iterator[tuple[RunningPublisher, Supervisor]]:
+    instance, port = new_instance(), free_port()
+    config = runtime_config(model, port, outputs={"preview_width": 320, "preview_hz": 4.0, "status_hz": 4.0})
+    cam = config.camera
+    perception = LatestRing(ring_name(instance, "perception"), perception_slot_bytes(GridSpec()), PERCEPTION_SLOTS,
+                            create=True)
+    camera = LatestRing(ring_name(instance, "camera"), camera_record_bytes(cam.width, cam.height), 4, create=True)
+    health = HealthReporter(instance, "perception")
+    supervisor = Supervisor(config, instance, specs("publisher"))
+    try:
+        supervisor.start()
+        yield RunningPublisher(instance, port, config, perception, camera, health), supervisor
+    finally:
+        supervisor.stop()
+        for ring in (perception, camera):
+            ring.close()
+        health.close()
+        unlink_instance(instance)
+
+
+def subscriber_session(port: int) -> zenoh.Session:
+    """A peer that keeps trying to reach the publisher (which may still be starting)."""
+    return zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"]))
+
+
+def test_publisher_serves_every_topic_over_zenoh(model_path: Path) -> None:
+    with running_publisher(model_path) as (pub, supervisor), subscriber_session(pub.port) as session:
+        samples = session.declare_subscriber(f"{pub.prefix}/**")
+        tokens = session.liveliness().declare_subscriber(f"{pub.prefix}/alive", history=True)
+        got: dict[str, list] = {t.suffix: [] for t in topics.TOPICS}
+
+        def drain() -> None:
+            while (sample := samples.try_recv()) is not None:
+                got[str(sample.key_expr).rsplit("/", 1)[-1]].append((str(sample.encoding), sample.payload.to_bytes()))
+
+        deadline = time.monotonic() + 90
+        garbage_sent = False
+        while time.monotonic() < deadline and not (len(got["detections"]) >= 5 and got["preview"] and len(got["status"]) >= 2):
+            pub.write(degraded=["radar_lost"] if pub.seq % 2 else None)
+            if got["detections"] and not garbage_sent:
+                pub.write_garbage()
+                garbage_sent = True
+            time.sleep(0.05)
+            drain()
+        assert len(got["detections"]) >= 5, {k: len(v) for k, v in got.items()}
+
+        # detections and grid: the ring's bytes unchanged, the table's encodings, in order
+        encoding = topics.TOPIC_BY_SUFFIX["detections"].encoding
+        seqs = []
+        for sample_encoding, payload in got["detections"]:
+            assert sample_encoding == encoding
+            msg = decode_detections(payload)
+            assert payload == pub.written[msg.seq]
+            seqs.append(msg.seq)
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        grid_encoding, grid_payload = got["drivable_grid"][-1]
+        assert grid_encoding == topics.TOPIC_BY_SUFFIX["drivable_grid"].encoding
+        grid = decode_grid(grid_payload)
+        assert grid.cells[:, grid.seq % 200].tolist() == [2] * 200 and grid.counts()["occupied"] == 200
+
+        # preview: a JPEG at the configured width, the box drawn in
+        jpeg_encoding, jpeg = got["preview"][-1]
+        assert jpeg_encoding == "image/jpeg"
+        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape == (180, 320, 3)
+        assert np.abs(image.astype(int) - (90, 80, 60)).max(axis=2).max() > 60  # drawn overlays
+
+        # status: every component of the table, the stand-in perception's rates, its reasons
+        status = decode_status(got["status"][-1][1])
+        assert status.vessel == "test-vessel" and set(status.components) >= {"perception", "publisher", "sensors"}
+        assert status.components["publisher"].state == "ok"
+        assert status.components["sensors"].state == "starting"  # nobody plays the drivers here
+        assert status.components["perception"].rates_hz["frames"] > 0
+        assert status.health == "degraded" and any(r.startswith("sensors: starting") for r in status.degraded)
+        assert status.components["publisher"].counters.get("bad_perception_records") == 1
+
+        # info: the configuration and the model's metadata
+        replies = list(session.get(f"{pub.prefix}/info", timeout=5.0))
+        info = decode_info(replies[0].ok.payload.to_bytes())
+        assert info.vessel == "test-vessel"
+        assert info.config["zenoh"]["listen"] == [f"tcp/127.0.0.1:{pub.port}"]
+        assert info.model["model_name"] == "asy-vrnet-nano" and info.model["input_size"] == [256, 256]
+
+        # liveliness: present while running, gone once stopped
+        alive = wait_until(lambda: tokens.try_recv(), 10, "the liveliness token")
+        assert alive.kind == zenoh.SampleKind.PUT and str(alive.key_expr) == f"{pub.prefix}/alive"
+        supervisor.stop()
+        gone = wait_until(lambda: tokens.try_recv(), 10, "the liveliness token to vanish")
+        assert gone.kind == zenoh.SampleKind.DELETE
+
+
+def test_status_folds_component_health_into_one_verdict() -> None:
+    table = specs("sensors", "perception", "publisher", "mavlink")
+    ok = {"state": "ok", "reason": "", "pid": 1, "age_s": 0.1, "counters": {"dropped_camera": 2}, "rates_hz": {},
+          "latency_ms": {"inference": {"p50": 30.0, "p99": 40.0}}, "cpu_percent": 50.0, "rss_mb": 100.0}
+    fresh = DetectionsMsg(0, TimeStamp(0, 0), 0, [], {}, ["radar_lost"], [])
+    records = {"sensors": dict(ok), "perception": dict(ok), "publisher": dict(ok)}
+    status = build_status(1, "v", records, table, fresh, 0.2)
+    assert status.health == "degraded" and status.degraded == ["radar_lost"]
+    assert status.drops == {"sensors.dropped_camera": 2, "perception.dropped_camera": 2, "publisher.dropped_camera": 2}
+    assert build_status(1, "v", records, table, DetectionsMsg(0, TimeStamp(0, 0), 0, [1], {}, [], []), 0.2).health == "ok"
+    records["perception"] = {**ok, "state": "failed", "reason": "no heartbeat for 6.0 s"}
+    failed = build_status(2, "v", records, table, fresh, 7.0)
+    assert failed.health == "failed"
+    assert "perception: failed (no heartbeat for 6.0 s)" in failed.degraded
+    assert "perception: no output for 7.0 s" in failed.degraded
+    records["perception"] = dict(ok)
+    records["mavlink"] = {**ok, "state": "failed", "reason": "serial port gone"}  # not critical
+    assert build_status(3, "v", records, table, None, None).health == "degraded"
+    assert json.loads(json.dumps(read_health("nobody", ["x"]))) == {"x": None}
