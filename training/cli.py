@@ -13,9 +13,12 @@ from edge_runtime.cli_support import build_parser as build_command_parser
 from edge_runtime.cli_support import run_parsed
 from edge_runtime.synth import cli as synth_cli
 from edge_runtime.waterscenes import check as dataset_check
+from training.engine import cli as train_cli
+from training.evaluation import cli as eval_cli
+from training.export import cli as export_cli
 from training.model import cli as model_cli
 
-COMMANDS = (dataset_check, synth_cli, model_cli)
+COMMANDS = (dataset_check, synth_cli, model_cli, eval_cli, train_cli, export_cli)
 
 
 def build_parser():

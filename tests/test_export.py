@@ -1,0 +1,163 @@
+"""`usv-train export`: the deployable graph of a small random-weights nano model reproduces PyTorch on
+real (synthetic-world) frames through the runtime's own preprocessing, carries complete metadata,
+and a file with missing or bad metadata is refused with the key named."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from edge_runtime.inference import OnnxModel, prepare_inputs
+from edge_runtime.model_metadata import MetadataError, ModelMetadata
+from edge_runtime.preprocess.revp import RevpConfig
+from edge_runtime.synth.world import SynthConfig, SyntheticWorld
+from edge_runtime.waterscenes.schema import DETECTION_CLASSES, SEMANTIC_CLASSES
+from training import cli as train_cli
+from training.data.normalize import normalize_images
+from training.decode import decode_outputs
+from training.engine.checkpoint import load_for_inference, save_checkpoint
+from training.engine.config import ExperimentConfig
+from training.export.export import build_metadata, untrained_network
+
+MODEL, SIZE, SEED = "asy-vrnet-nano", (64, 64), 0
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One export per session, shared through the session's base temp folder with the other test
+    modules of the export (they build the identical file): the dynamo export takes most of a minute."""
+    path = tmp_path_factory.getbasetemp() / f"{MODEL}-64x64-seed{SEED}.onnx"
+    if not path.exists():
+        assert train_cli.main(["export", "--untrained", MODEL, "--size", "64x64", "--seed", str(SEED),
+                               "--out", str(path)]) == 0
+    return path
+
+
+def torch_reference(network: torch.nn.Module, image_bgr: np.ndarray, revp: np.ndarray) -> tuple[np.ndarray, ...]:
+    """What evaluation computes, written out here independently of the export's wrapper."""
+    rgb = torch.from_numpy(image_bgr[..., ::-1].transpose(2, 0, 1).copy())[None]
+    with torch.no_grad():
+        output = network(normalize_images(rgb), torch.from_numpy(revp)[None])
+    decoded = decode_outputs(output.detection, network.strides)
+    return (decoded.boxes_xyxy[0].numpy(), decoded.obj_logits[0].sigmoid().numpy(),
+            decoded.cls_logits[0].sigmoid().numpy(), output.segmentation[0].argmax(0).numpy())
+
+
+def test_onnxruntime_matches_pytorch_on_synthetic_frames(exported: Path) -> None:
+    network, _ = untrained_network(MODEL, SIZE, SEED)
+    model = OnnxModel(exported)
+    world = SyntheticWorld(SynthConfig(width=160, height=90, seed=11))
+    for index in range(3):
+        image, revp = prepare_inputs(world.frame(index), model.metadata)
+        assert revp.any(), "the frame should carry radar returns so the radar branch is exercised"
+        got = model.run(image, revp)
+        boxes, obj, cls, seg = torch_reference(network, image, revp)
+        anchors = sum((SIZE[0] // s) * (SIZE[1] // s) for s in (8, 16, 32))
+        assert got.boxes.shape == (anchors, 4) and got.cls.shape == (anchors, len(DETECTION_CLASSES))
+        assert float(np.abs(got.boxes - boxes).max()) <= 1e-4
+        assert float(np.abs(got.obj - obj).max()) <= 1e-4
+        assert float(np.abs(got.cls - cls).max()) <= 1e-4
+        assert got.seg_map.dtype == np.uint8 and got.seg_map.shape == (SIZE[1], SIZE[0])
+        assert np.mean(got.seg_map == seg) >= 0.999
+
+
+def test_graph_takes_raw_bgr_pixels(exported: Path) -> None:
+    """Read as BGR, not RGB: the graph itself reorders the channels (a saturated blue and green
+    image, whose RGB reading is very different)."""
+    model = OnnxModel(exported)
+    image = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
+    image[..., 0] = 255
+    image[:, : SIZE[0] // 2, 1] = 200
+    revp = np.zeros((4, SIZE[1], SIZE[0]), np.float32)
+    network, _ = untrained_network(MODEL, SIZE, SEED)
+    got = model.run(image, revp)
+    boxes_if_bgr = torch_reference(network, image, revp)[0]
+    boxes_if_rgb = torch_reference(network, np.ascontiguousarray(image[..., ::-1]), revp)[0]
+    assert np.abs(got.boxes - boxes_if_bgr).max() <= 1e-4
+    assert np.abs(got.boxes - boxes_if_rgb).max() > 1e-3
+
+
+def test_every_metadata_field_reads_back(exported: Path) -> None:
+    metadata = ModelMetadata.from_file(exported)
+    assert metadata.model_name == MODEL and metadata.model_version == f"untrained-seed{SEED}"
+    assert metadata.precision == "fp32" and metadata.quantization is None
+    assert metadata.detection_classes == DETECTION_CLASSES
+    assert metadata.segmentation_classes == SEMANTIC_CLASSES
+    assert metadata.drivable_class == "water" and metadata.drivable_index == SEMANTIC_CLASSES.index("water")
+    assert metadata.input_size == SIZE and metadata.letterbox_pad_value == 114 and metadata.radar_frames == 1
+    assert metadata.revp == RevpConfig()
+    assert metadata.metrics == {}
+    assert metadata.source["untrained"] is True and metadata.source["init_seed"] == SEED
+    assert metadata.source["config"]["model"]["name"] == MODEL
+    assert metadata.source["config"]["data"]["input_size"] == list(SIZE)
+    assert "git_commit" in metadata.source and "torch" in metadata.source["exporter"]
+    assert metadata.schema_version == 1
+    assert ModelMetadata.from_props(metadata.to_props()) == metadata
+
+
+def rewrite_props(source: Path, target: Path, change: dict[str, str | None]) -> Path:
+    """A copy of the model with metadata entries replaced (None = removed)."""
+    proto = onnx.load(str(source))
+    props = {p.key: p.value for p in proto.metadata_props}
+    for key, value in change.items():
+        if value is None:
+            props.pop(key)
+        else:
+            props[key] = value
+    del proto.metadata_props[:]
+    for key, value in props.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(proto, str(target))
+    return target
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"usv_edge.input_size": None}, "'usv_edge.input_size' is missing"),
+        ({"usv_edge.revp": '{"range_max_m": 150.0}'}, "usv_edge.revp"),
+        ({"usv_edge.drivable_class": '"lava"'}, "usv_edge.drivable_class"),
+        ({"usv_edge.radar_frames": "{not json"}, "'usv_edge.radar_frames' is not valid JSON"),
+    ],
+)
+def test_bad_metadata_is_refused_naming_the_key(exported: Path, tmp_path: Path, change: dict, named: str) -> None:
+    broken = rewrite_props(exported, tmp_path / "broken.onnx", change)
+    with pytest.raises(MetadataError, match=re.escape(named)) as caught:
+        OnnxModel(broken)
+    assert str(broken) in str(caught.value)
+
+
+def test_checkpoint_metadata_records_metrics_and_origin(tmp_path: Path) -> None:
+    network, _ = untrained_network(MODEL, SIZE, SEED)
+    config = ExperimentConfig().replace("data", input_size=list(SIZE), revp=RevpConfig(splat_radius=1).to_dict())
+    checkpoint = tmp_path / "best.pt"
+    save_checkpoint(checkpoint, {
+        "model": network.state_dict(), "ema": None, "optimizer": {}, "scheduler": {}, "scaler": {}, "weighting": {},
+        "rng": {}, "epoch": 7, "step": 70, "metrics": {"map50_95": 0.25, "drivable_miou": math.nan},
+        "best_metric": 0.25, "config": config.to_dict(),
+    })
+    _, info = load_for_inference(checkpoint)
+    metadata = build_metadata(info, {"checkpoint": checkpoint.name}, data_seed=3)
+    assert metadata.model_version == "epoch7-step70"
+    assert metadata.metrics == {"map50_95": 0.25, "drivable_miou": None}  # NaN (not measured) stays unmeasured
+    assert metadata.revp.splat_radius == 1
+    assert metadata.source["checkpoint"] == "best.pt" and metadata.source["data_seed"] == 3
+    assert metadata.source["epoch"] == 7 and metadata.source["config"] == config.to_dict()
+    assert ModelMetadata.from_props(metadata.to_props()) == metadata
+
+
+def test_export_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nope.pt"
+    assert train_cli.main(["export", "--weights", str(missing), "--out", str(tmp_path / "m.onnx")]) == 2
+    assert str(missing) in capsys.readouterr().err
+    assert train_cli.main(["export", "--untrained", MODEL, "--size", "100x64", "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "multiples of 32" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()
+
