@@ -161,3 +161,14 @@ def test_export_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.Captu
     assert "multiples of 32" in capsys.readouterr().err
     assert not (tmp_path / "m.onnx").exists()
 
+
+
+def test_exported_graph_stores_each_constant_once_without_debug_records(exported: Path) -> None:
+    proto = onnx.load(str(exported))
+    contents = [(t.data_type, tuple(t.dims), t.raw_data) for t in proto.graph.initializer if t.raw_data]
+    assert len(contents) == len(set(contents)), "identical initializers were stored more than once"
+    assert not any(node.metadata_props or node.doc_string for node in proto.graph.node)
+    # the compaction renames inputs: every node input must still resolve
+    known = {t.name for t in proto.graph.initializer} | {i.name for i in proto.graph.input}
+    known |= {out for node in proto.graph.node for out in node.output}
+    assert all(name in known for node in proto.graph.node for name in node.input if name)

@@ -172,9 +172,38 @@ def check_size(input_size: tuple[int, int]) -> None:
         )
 
 
+def compact_graph(proto: onnx.ModelProto) -> None:
+    """Shrink an exported graph without changing what it computes: drop the exporter's per-node
+    debug records (stack traces, FX names) and store each distinct constant once. The exporter
+    folds every use of a shape-derived index tensor into its own copy, which at 320 input adds
+    megabytes the vessel's disk and the 20 MB bundle limit do not have."""
+    for node in proto.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+    first_of: dict[tuple[int, tuple[int, ...], bytes], str] = {}
+    renamed: dict[str, str] = {}
+    kept = []
+    for tensor in proto.graph.initializer:
+        key = (tensor.data_type, tuple(tensor.dims), tensor.raw_data)
+        if tensor.raw_data and key in first_of:
+            renamed[tensor.name] = first_of[key]
+        else:
+            first_of.setdefault(key, tensor.name)
+            kept.append(tensor)
+    if not renamed:
+        return
+    del proto.graph.initializer[:]
+    proto.graph.initializer.extend(kept)
+    for node in proto.graph.node:
+        for i, name in enumerate(node.input):
+            if name in renamed:
+                node.input[i] = renamed[name]
+
+
 def write_metadata(path: Path, metadata: ModelMetadata) -> None:
-    """Replace the file's ``usv_edge.*`` metadata entries with ``metadata``'s."""
+    """Replace the file's ``usv_edge.*`` metadata entries with ``metadata``'s (and compact the graph)."""
     proto = onnx.load(str(path))
+    compact_graph(proto)
     kept = [(p.key, p.value) for p in proto.metadata_props if not p.key.startswith("usv_edge.")]
     del proto.metadata_props[:]
     for key, value in [*kept, *metadata.to_props().items()]:

@@ -50,10 +50,12 @@ def cluster_similarity(points: Tensor, centres: Tensor, alpha: Tensor, beta: Ten
 
 
 def hard_assign(similarity: Tensor) -> Tensor:
-    """Keep each point's similarity to its most similar centre only, zero elsewhere (argmax +
-    scatter: exports to ONNX, exactly one centre per point even on ties)."""
+    """Keep each point's similarity to its most similar centre only, zero elsewhere (argmax
+    compared with the centre indices: exactly one centre per point even on ties, and an ONNX graph
+    without a map-sized constant, which a scatter into ``zeros_like`` folds into the file)."""
     best = similarity.argmax(dim=-1, keepdim=True)
-    return similarity * torch.zeros_like(similarity).scatter(-1, best, 1.0)
+    centres = torch.arange(similarity.shape[-1], device=similarity.device)
+    return similarity * (best == centres).to(similarity.dtype)
 
 
 def aggregate(similarity: Tensor, values: Tensor, centre_values: Tensor) -> Tensor:
