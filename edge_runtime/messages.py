@@ -1,14 +1,16 @@
 """Every message the runtime emits, with its encoder and a strict, typed decoder.
 
-The same bytes travel in the ``perception`` shared-memory ring (read by the MAVLink bridge) and
-on zenoh (read by dashboards), so a dashboard needs nothing but ``pip install usv-edge`` and
+The same messages travel in the ``perception`` shared-memory ring (read by the MAVLink bridge) and
+on zenoh (read by dashboards; the publisher adds the vessel's pose and the detections' latitude and
+longitude on the way out), so a dashboard needs nothing but ``pip install usv-edge`` and
 ``decode_detections`` / ``decode_grid`` / ``decode_status`` / ``decode_info``
 (docs/interfaces.md has every field with examples).
 
 Decoders never guess: a missing field, a value of the wrong type or a truncated binary message is
 a ``MessageError`` naming the message and the field (JSON) or the byte offset (binary), because a
 defaulted range or a misread grid cell would tell the boat water is clear when it is not. Unknown
-JSON fields are ignored, so newer producers may add fields without breaking older readers.
+JSON fields are ignored, so newer producers may add fields without breaking older readers, and
+fields added later (``vessel_pose``, a detection's ``lat``/``lon``) may be absent, read as None.
 
 Conventions: times are nanoseconds of the capture (``mono_ns`` of the producer's monotonic clock,
 for latency and staleness on the same machine; ``wall_ns`` of its UTC clock, to line streams up
@@ -46,12 +48,17 @@ class TimeStamp:
 class _Fields:
     """Typed access to one JSON object; every error names the message and the dotted field.
 
-    Every field must be present; "optional" ones may be null (the encoders always write them)."""
+    Every field must be present; "optional" ones may be null (the encoders always write them).
+    Fields added after a message's first version may also be absent (``present``)."""
 
     def __init__(self, data: Any, where: str) -> None:
         if not isinstance(data, dict):
             raise MessageError(f"{where}: expected a JSON object, got {type(data).__name__}")
         self.data, self.where = data, where
+
+    def present(self, name: str) -> bool:
+        """Whether a field that older producers do not write is here and not null."""
+        return self.data.get(name) is not None
 
     def _get(self, name: str) -> Any:
         if name not in self.data:
@@ -175,10 +182,28 @@ class Detection:
     position_body_m: tuple[float, float] | None = None  # (x forward, y right)
     range_source: str = "none"
     radar_points: int = 0  # radar returns in the cluster that gave the range (0 unless "radar")
+    lat: float | None = None  # WGS-84 degrees of position_body_m, placed by the vessel's pose (publisher)
+    lon: float | None = None
 
     def __post_init__(self) -> None:
         if self.range_source not in RANGE_SOURCES:
             raise MessageError(f"detection.range_source: expected one of {list(RANGE_SOURCES)}, got {self.range_source!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VesselPose:
+    """Where the autopilot says the vessel is (HEARTBEAT, ATTITUDE, GLOBAL_POSITION_INT through the
+    MAVLink bridge); a value is None until the autopilot has sent it. Keyword-only, so the bridge's
+    ring record (``mavlink.geo.PoseRecord``) can add its arrival time in front."""
+
+    lat_deg: float | None = None  # WGS-84
+    lon_deg: float | None = None
+    alt_m: float | None = None  # above mean sea level
+    heading_deg: float | None = None  # clockwise from true north
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+    ground_speed_mps: float | None = None
+    autopilot_system: int | None = None  # MAVLink system id of the autopilot heard
 
 
 @dataclass
@@ -192,6 +217,7 @@ class DetectionsMsg:
     latency_ms: dict[str, float]  # per stage, and "total" = capture to message
     degraded: list[str]  # e.g. ["radar_lost"]; empty when every input is healthy
     detections: list[Detection] = field(default_factory=list)
+    vessel_pose: VesselPose | None = None  # the autopilot's, added by the publisher; None without a fresh one
 
 
 def encode_detections(msg: DetectionsMsg) -> bytes:
@@ -210,11 +236,23 @@ def decode_detections(payload: bytes | bytearray | memoryview | str) -> Detectio
             elevation_deg=item.number("elevation_deg", True),
             position_body_m=item.numbers("position_body_m", 2, optional=True),
             range_source=item.text("range_source", RANGE_SOURCES), radar_points=item.integer("radar_points"),
+            lat=item.number("lat") if item.present("lat") else None,
+            lon=item.number("lon") if item.present("lon") else None,
         ))
     return DetectionsMsg(
         seq=top.integer("seq"), stamp=top.stamp(), camera_seq=top.integer("camera_seq"),
         radar_seqs=top.integers("radar_seqs"), latency_ms=top.number_map("latency_ms"),
         degraded=top.texts("degraded"), detections=detections,
+        vessel_pose=_decode_pose(top.obj("vessel_pose")) if top.present("vessel_pose") else None,
+    )
+
+
+def _decode_pose(pose: _Fields) -> VesselPose:
+    return VesselPose(
+        lat_deg=pose.number("lat_deg", True), lon_deg=pose.number("lon_deg", True), alt_m=pose.number("alt_m", True),
+        heading_deg=pose.number("heading_deg", True), roll_deg=pose.number("roll_deg", True),
+        pitch_deg=pose.number("pitch_deg", True), ground_speed_mps=pose.number("ground_speed_mps", True),
+        autopilot_system=pose.integer("autopilot_system", True),
     )
 
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import write_root
 from torch import Tensor, nn
 
 from edge_runtime.postprocess import Detections
@@ -25,7 +26,6 @@ from edge_runtime.waterscenes.schema import (
     RadarPoints,
     Sample,
 )
-from edge_runtime.waterscenes.writer import WaterScenesWriter
 from training import cli as train_cli
 from training.data import WaterScenesDataset, build_loader
 from training.engine.checkpoint import save_checkpoint
@@ -207,11 +207,7 @@ def frame_sample(frame_id: str) -> Sample:
 
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("waterscenes")
-    with WaterScenesWriter(root) as writer:
-        for frame_id in FRAMES:
-            writer.write(frame_sample(frame_id), split="val")
-    return root
+    return write_root(tmp_path_factory.mktemp("waterscenes"), [(frame_sample(frame_id), "val") for frame_id in FRAMES])
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from edge_runtime.config import config_from_toml
-from edge_runtime.mavlink.geo import read_vessel_pose
+from edge_runtime.mavlink.geo import VesselPoseReader
 from edge_runtime.mavlink.link import mavlink, mavutil
 from edge_runtime.mavlink.sectors import SectorLayout
 from edge_runtime.messages import FREE, OCCUPIED, Detection, DetectionsMsg, GridMsg, TimeStamp, encode_perception
@@ -208,7 +208,8 @@ def test_heartbeat_and_obstacle_distance_put_the_obstacle_in_its_sector(udp_rig:
                  if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
     assert intervals == {mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}
 
-    pose = read_vessel_pose(rig.instance)
+    with VesselPoseReader(rig.instance) as reader:
+        pose = reader.latest()
     assert pose is not None and pose.lat_deg == pytest.approx(52.0) and pose.lon_deg == pytest.approx(4.0)
     assert pose.heading_deg == pytest.approx(90.0) and pose.autopilot_system == 1
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +12,13 @@ import pytest
 
 from edge_runtime.config import config_from_toml
 from edge_runtime.mavlink.bridge import FeedState, feed_state, settings_from_config
-from edge_runtime.mavlink.geo import VesselPose, body_to_latlon, georeference_detections
+from edge_runtime.mavlink.geo import PoseRecord, body_to_latlon, georeference_detections
 from edge_runtime.mavlink.link import mavlink, parse_link_url
 from edge_runtime.mavlink.signing import SigningKeyError, read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync
 from edge_runtime.messages import (
-    FREE, Detection, DetectionsMsg, GridMsg, PerceptionFrame, TimeStamp, decode_detections, encode_detections,
+    FREE, Detection, DetectionsMsg, GridMsg, PerceptionFrame, TimeStamp, VesselPose, decode_detections,
+    encode_detections,
 )
 
 
@@ -122,28 +124,33 @@ def test_feed_state_and_what_the_autopilot_is_told() -> None:
 
 
 def test_body_points_to_latitude_and_longitude() -> None:
-    north = VesselPose(0, lat_deg=52.0, lon_deg=4.0, heading_deg=0.0)
+    north = PoseRecord(0, lat_deg=52.0, lon_deg=4.0, heading_deg=0.0)
     lat, lon = body_to_latlon(north, 100.0, 0.0)  # 100 m ahead, heading north
     assert (lat - 52.0) * 111_320 == pytest.approx(100.0, rel=0.01) and lon == pytest.approx(4.0)
-    east = VesselPose(0, lat_deg=52.0, lon_deg=4.0, heading_deg=90.0)
+    east = PoseRecord(0, lat_deg=52.0, lon_deg=4.0, heading_deg=90.0)
     lat, lon = body_to_latlon(east, 0.0, -50.0)  # 50 m to port while heading east = 50 m north
     assert (lat - 52.0) * 111_320 == pytest.approx(50.0, rel=0.01)
     assert lon == pytest.approx(4.0, abs=1e-9)
-    assert body_to_latlon(VesselPose(0, lat_deg=52.0, lon_deg=4.0), 1.0, 0.0) is None  # no heading
+    assert body_to_latlon(PoseRecord(0, lat_deg=52.0, lon_deg=4.0), 1.0, 0.0) is None  # no heading
 
 
 def test_georeferenced_detections_keep_the_schema_and_add_the_pose() -> None:
     ranged = Detection(4, "boat", 0.8, (1, 2, 3, 4), 20.0, 0.0, None, None, (20.0, 0.0), "water_plane")
     unranged = Detection(3, "ship", 0.7, (1, 2, 3, 4))
     payload = encode_detections(DetectionsMsg(5, TimeStamp(1, 2), 5, [], {"total": 9.0}, [], [ranged, unranged]))
-    pose = VesselPose(1_000, lat_deg=52.0, lon_deg=4.0, alt_m=0.5, heading_deg=0.0)
+    pose = PoseRecord(1_000, lat_deg=52.0, lon_deg=4.0, alt_m=0.5, heading_deg=0.0)
     enriched = georeference_detections(payload, pose, now_ns=2_000)
     message = json.loads(enriched)
     assert message["vessel_pose"]["lat_deg"] == 52.0 and "mono_ns" not in message["vessel_pose"]
     first, second = message["detections"]
     assert (first["lat"] - 52.0) * 111_320 == pytest.approx(20.0, rel=0.01) and first["lon"] == pytest.approx(4.0)
     assert second["lat"] is None and second["lon"] is None
-    assert decode_detections(enriched) == decode_detections(payload)  # older readers see the same message
+    typed = decode_detections(enriched)  # the typed decoder reads the additions ...
+    assert typed.vessel_pose == VesselPose(lat_deg=52.0, lon_deg=4.0, alt_m=0.5, heading_deg=0.0)
+    assert (typed.detections[0].lat, typed.detections[0].lon) == (first["lat"], first["lon"])
+    assert typed.detections[1].lat is None and typed.detections[1].lon is None
+    stripped = replace(typed, vessel_pose=None, detections=[replace(d, lat=None, lon=None) for d in typed.detections])
+    assert stripped == decode_detections(payload)  # ... and everything else is the message as it was
     stale = json.loads(georeference_detections(payload, pose, now_ns=1_000 + 3_000_000_000))
     assert stale["vessel_pose"] is None and stale["detections"][0]["lat"] is None
     assert math.isclose(json.loads(georeference_detections(payload, None, 0))["detections"][0]["range_m"], 20.0)

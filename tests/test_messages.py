@@ -22,7 +22,9 @@ from edge_runtime.messages import (
     MessageError,
     StatusMsg,
     TimeStamp,
+    VesselPose,
 )
+from edge_runtime.mavlink.geo import PoseRecord, body_to_latlon
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "interfaces.md"
 
@@ -72,9 +74,42 @@ def test_detections_decoder_names_the_bad_field() -> None:
 
 def test_decoders_ignore_unknown_fields_for_forward_compatibility() -> None:
     raw = json.loads(messages.encode_detections(_detections()))
-    raw["vessel_pose"] = {"lat": 1.0}
-    raw["detections"][0]["lat"] = 52.1
+    raw["sea_state"] = {"beaufort": 3.0}
+    raw["detections"][0]["track_id"] = 52
     assert messages.decode_detections(json.dumps(raw)) == _detections()
+
+
+def test_vessel_pose_and_latitude_longitude_are_typed_and_optional() -> None:
+    msg = _detections()
+    msg.vessel_pose = VesselPose(lat_deg=52.0, lon_deg=4.0, heading_deg=80.0, autopilot_system=1)
+    msg.detections[0].lat, msg.detections[0].lon = 52.0001, 4.0005
+    assert messages.decode_detections(messages.encode_detections(msg)) == msg
+    raw = json.loads(messages.encode_detections(_detections()))
+    assert raw["vessel_pose"] is None and raw["detections"][0]["lat"] is None  # the encoder writes them null
+    del raw["vessel_pose"]  # a producer older than these fields: read as None, not an error
+    for detection in raw["detections"]:
+        del detection["lat"], detection["lon"]
+    assert messages.decode_detections(json.dumps(raw)) == _detections()
+    raw["vessel_pose"] = {"lat_deg": "52 N"}
+    with pytest.raises(MessageError, match=r"detections\.vessel_pose\.lat_deg: expected a finite number or null"):
+        messages.decode_detections(json.dumps(raw))
+    raw["vessel_pose"] = {"lat_deg": 52.0}
+    with pytest.raises(MessageError, match=r"detections\.vessel_pose\.lon_deg: missing"):
+        messages.decode_detections(json.dumps(raw))
+    raw["vessel_pose"] = None
+    raw["detections"][1]["lon"] = "east"
+    with pytest.raises(MessageError, match=r"detections\.detections\[1\]\.lon: expected a finite number"):
+        messages.decode_detections(json.dumps(raw))
+
+
+def test_the_documented_detections_example_decodes() -> None:
+    example = DOC.read_text().split("## `<prefix>/detections`", 1)[1].split("```json\n", 1)[1].split("```", 1)[0]
+    msg = messages.decode_detections(example)
+    assert msg.vessel_pose is not None and msg.vessel_pose.heading_deg == 80.0
+    boat = msg.detections[0]
+    place = body_to_latlon(PoseRecord(0, lat_deg=52.0, lon_deg=4.0, heading_deg=80.0), *boat.position_body_m)
+    assert (boat.lat, boat.lon) == pytest.approx(place, abs=1e-7)  # the example's numbers are the real formula's
+    assert msg.detections[2].lat is None and msg.detections[2].lon is None
 
 
 def test_nan_is_refused_when_encoding() -> None:

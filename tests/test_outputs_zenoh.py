@@ -1,27 +1,32 @@
 """The publisher process over real zenoh on loopback: what the perception ring holds goes out
-byte for byte with the documented encodings, a preview, status, a liveliness token that vanishes
-on stop, the info queryable; a damaged record is counted and skipped. This test writes the rings
+byte for byte with the documented encodings (the detections with the vessel's pose and lat/lon
+once the bridge's vessel ring has one), a preview, status, a liveliness token that vanishes on
+stop, the info queryable; a damaged record is counted and skipped. This test writes the rings
 and health a perception process would (real rings, real HealthReporter)."""
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
+import math
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import zenoh
 from test_perception_process import model_path, free_port, new_instance, runtime_config, specs, wait_until  # noqa: F401
 
 from edge_runtime import topics
 from edge_runtime.config import RuntimeConfig
 from edge_runtime.drivers.records import CameraFrame, camera_record_bytes, encode_camera
+from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
 from edge_runtime.messages import (
-    Detection, DetectionsMsg, TimeStamp, decode_detections, decode_grid, decode_info, decode_status,
+    Detection, DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
     encode_detections, encode_perception,
 )
 from edge_runtime.outputs.publisher import build_status
@@ -112,9 +117,14 @@ def test_publisher_serves_every_topic_over_zenoh(model_path: Path) -> None:
             while (sample := samples.try_recv()) is not None:
                 got[str(sample.key_expr).rsplit("/", 1)[-1]].append((str(sample.encoding), sample.payload.to_bytes()))
 
+        def garbage_counted() -> bool:  # a status taken after the publisher skipped the damaged record
+            return bool(got["status"]) and "bad_perception_records" in decode_status(
+                got["status"][-1][1]).components["publisher"].counters
+
         deadline = time.monotonic() + 90
         garbage_sent = False
-        while time.monotonic() < deadline and not (len(got["detections"]) >= 5 and got["preview"] and len(got["status"]) >= 2):
+        while time.monotonic() < deadline and not (len(got["detections"]) >= 5 and got["preview"]
+                                                   and len(got["status"]) >= 2 and garbage_counted()):
             pub.write(degraded=["radar_lost"] if pub.seq % 2 else None)
             if got["detections"] and not garbage_sent:
                 pub.write_garbage()
@@ -166,6 +176,45 @@ def test_publisher_serves_every_topic_over_zenoh(model_path: Path) -> None:
         supervisor.stop()
         gone = wait_until(lambda: tokens.try_recv(), 10, "the liveliness token to vanish")
         assert gone.kind == zenoh.SampleKind.DELETE
+
+
+def test_detections_go_out_with_the_vessel_pose_and_latitude_longitude(model_path: Path) -> None:
+    """The bridge's pose (written into the vessel ring as the bridge writes it) reaches the published
+    detections: null while there is none, then the pose and each positioned detection's lat/lon."""
+    with running_publisher(model_path) as (pub, _), subscriber_session(pub.port) as session:
+        samples = session.declare_subscriber(f"{pub.prefix}/detections")
+
+        def published(until: Callable[[DetectionsMsg], bool], what: str, each: Callable[[], None] = lambda: None):
+            def write_and_receive() -> DetectionsMsg | None:
+                each()
+                pub.write()
+                while (sample := samples.try_recv()) is not None:
+                    if until(msg := decode_detections(sample.payload.to_bytes())):
+                        return msg
+                return None
+            return wait_until(write_and_receive, 90, what)
+
+        without = published(lambda msg: True, "detections without a vessel ring")
+        assert without.vessel_pose is None and (without.detections[0].lat, without.detections[0].lon) == (None, None)
+
+        vessel = LatestRing(ring_name(pub.instance, VESSEL_STREAM), VESSEL_SLOT_BYTES, 2, create=True)  # bridge starts
+        heading_east = PoseRecord(0, lat_deg=52.0, lon_deg=4.0, alt_m=0.4, heading_deg=90.0, autopilot_system=1)
+        pose_seq = itertools.count()
+
+        def write_fresh_pose() -> None:  # as the bridge does while the autopilot talks
+            stamp = Stamp.now(next(pose_seq))
+            vessel.write(replace(heading_east, mono_ns=stamp.mono_ns).to_json(), stamp)
+
+        try:
+            placed = published(lambda msg: msg.vessel_pose is not None, "detections with the pose", write_fresh_pose)
+        finally:
+            vessel.close()
+        assert placed.vessel_pose == VesselPose(lat_deg=52.0, lon_deg=4.0, alt_m=0.4, heading_deg=90.0,
+                                                autopilot_system=1)
+        boat = placed.detections[0]
+        assert boat.position_body_m == (31.33, -3.29)  # heading east: 31.33 m east, 3.29 m (to port) north
+        assert (boat.lat - 52.0) * 111_320 == pytest.approx(3.29, rel=0.01)
+        assert (boat.lon - 4.0) * 111_320 * math.cos(math.radians(52.0)) == pytest.approx(31.33, rel=0.01)
 
 
 def test_status_folds_component_health_into_one_verdict() -> None:

@@ -1,4 +1,5 @@
-"""The driver registry builds every configured source; the sim source paces the synthetic world in real time."""
+"""The driver registry builds every configured source from its section; sources pace recorded and
+simulated events to the clock (the sim source: the synthetic world in real time)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import pytest
 
 from edge_runtime.config import config_from_toml
 from edge_runtime.drivers import DRIVERS, build_source
+from edge_runtime.drivers.base import wait_until_due
+from edge_runtime.drivers.camera import OpenCvCamera
+from edge_runtime.drivers.radar_csv import RadarCsvReplay
 from edge_runtime.drivers.sim import world_for
 from edge_runtime.waterscenes.schema import RadarPoints
 
@@ -28,6 +32,27 @@ def test_every_driver_name_builds_a_source(driver: str) -> None:
     source = build_source(getattr(config_from_toml(text), kind))
     assert isinstance(source.counters, dict)
     assert all(callable(getattr(source, method)) for method in ("open", "read", "close"))
+
+
+def test_the_registry_builds_each_source_from_its_section_with_every_option() -> None:
+    camera = build_source(config_from_toml(
+        '[camera]\ndriver = "opencv"\n[camera.opencv]\nsource = "clip.avi"\nfps = 12.0\nloop = true\n'
+        '[radar]\ndriver = "none"\n').camera)
+    assert type(camera) is OpenCvCamera and (camera.fps, camera.loop) == (12.0, True)
+    radar = build_source(config_from_toml(
+        '[camera]\ndriver = "opencv"\n[radar]\ndriver = "radar_csv"\n'
+        '[radar.radar_csv]\npath = "/x"\nspeed = 2.0\nloop = false\nmax_gap_s = 3.5\n').radar)
+    assert type(radar) is RadarCsvReplay and (radar.speed, radar.loop, radar.max_gap_s) == (2.0, False, 3.5)
+
+
+def test_wait_until_due_sleeps_to_the_due_time_and_says_how_late() -> None:
+    due = time.monotonic_ns() + 30_000_000
+    assert wait_until_due(due, 5.0) == 0 and time.monotonic_ns() >= due  # due within the read: waited for
+    start = time.monotonic()
+    assert wait_until_due(time.monotonic_ns() + 60_000_000_000, 0.02) is None  # not due: the read times out
+    assert 0.02 <= time.monotonic() - start < 5.0
+    overdue = wait_until_due(time.monotonic_ns() - 40_000_000, 5.0)
+    assert overdue is not None and 40_000_000 <= overdue < 5_000_000_000  # at once, with its lateness
 
 
 def test_unknown_driver_is_refused() -> None:

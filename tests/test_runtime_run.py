@@ -58,6 +58,34 @@ def test_missing_replay_folder_is_refused(tmp_path: Path, capsys: pytest.Capture
     assert code == 2 and f"{config}: camera.replay.path: {tmp_path / 'gone'}: no such folder" in err
 
 
+@pytest.mark.parametrize("mavlink,field", [
+    ('url = "udp:127.0.0.1:14550"', "mavlink.url = 'udp:127.0.0.1:14550': not a link this bridge opens"),
+    ("max_distance_m = 700.0", "[mavlink]: max_distance_m 700.0 is too far"),
+    ('signing_key_file = "absent.key"', "mavlink.signing_key_file = 'KEY': no such file; make one with"),
+    ('signing_key_file = "open.key"', "mavlink.signing_key_file = 'KEY': refusing a key that group or others"),
+])
+def test_bad_mavlink_section_stops_start_up_naming_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                             mavlink: str, field: str) -> None:
+    key = tmp_path / "open.key"
+    key.write_bytes(bytes(32))
+    key.chmod(0o644)
+    config = tmp_path / "boat.toml"
+    config.write_text(f"[mavlink]\nenabled = true\n{mavlink}\n")
+    named = mavlink.split('"')[1] if '"' in mavlink else ""
+    code, err = run_cli(capsys, "--config", str(config), "--model", str(tmp_path / "absent.onnx"))
+    assert code == 2
+    assert f"{config}: {field.replace('KEY', str(tmp_path / named))}" in err
+    assert "no such model file" not in err  # stopped before the model check
+    assert not list(SHM_DIR.glob("usv-usv_*"))  # nothing was started
+
+
+def test_disabled_mavlink_section_is_not_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    config = tmp_path / "boat.toml"
+    config.write_text('[mavlink]\nenabled = false\nurl = "udp:127.0.0.1:14550"\n')
+    code, err = run_cli(capsys, "--config", str(config), "--model", str(tmp_path / "absent.onnx"))
+    assert code == 2 and "absent.onnx: no such model file" in err and "mavlink.url" not in err
+
+
 def test_help_teaches_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         usv_edge(["run", "--help"])

@@ -65,6 +65,25 @@ def test_frame_shapes_and_calibration(frames: list[Sample]) -> None:
         assert np.allclose(s.calib.P[:, :3], rig.K) and np.allclose(s.calib.P[:, 3], 0)
 
 
+def test_rig_is_the_runtime_geometry_of_its_mounting() -> None:
+    """The synthetic camera (the runtime's CameraGeometry underneath): a pinhole of the given field of
+    view, pitched down, whose water points project back onto their own pixels."""
+    rig = CameraRig(W, H, hfov_deg=60.0, height_m=2.0, pitch_deg=5.0)
+    focal = W / 2 / math.tan(math.radians(30.0))
+    assert np.allclose(rig.calibration().P, [[focal, 0, W / 2, 0], [0, focal, H / 2, 0], [0, 0, 1, 0]])
+    c, s = math.cos(math.radians(5.0)), math.sin(math.radians(5.0))
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    assert np.allclose(rig.calibration().T_camera_radar[:3, :3], R)
+    assert np.allclose(rig.calibration().T_camera_radar[:3, 3], R @ np.array(rig.radar_offset_m))
+    u, v = np.array([10.5, 160.0, 300.0]), np.array([170.5, 120.0, rig.horizon_row + 2.0])
+    x, z = rig.water_hits(u, v)
+    assert np.all(z > 0) and z[2] > 200.0  # forward; just below the horizon is far away
+    uvw = rig.K @ (R @ np.stack([x, np.full(3, 2.0), z]))  # on the water: 2 m below the camera
+    assert np.allclose(uvw[:2] / uvw[2], [u, v])
+    above = rig.water_hits(np.array([160.0]), np.array([rig.horizon_row - 0.5]))
+    assert np.isnan(above[0]).all() and np.isnan(above[1]).all()
+
+
 def test_every_radar_column_finite_and_consistent(frames: list[Sample]) -> None:
     counts = []
     for s in frames:

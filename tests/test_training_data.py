@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import write_root
 
 from edge_runtime.preprocess.letterbox import letterbox_transform
 from edge_runtime.preprocess.revp import RevpConfig, revp_map
@@ -23,7 +24,6 @@ from edge_runtime.waterscenes.schema import (
     RadarPoints,
     Sample,
 )
-from edge_runtime.waterscenes.writer import WaterScenesWriter
 from training.data import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -124,14 +124,12 @@ def frame(frame_id: str, *, labelled: bool = True, free_space_only: bool = False
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("waterscenes")
-    with WaterScenesWriter(path) as writer:
-        for i in range(1, 5):
-            writer.write(frame(f"{i:05d}"), "train")
-        writer.write(frame("00005", labelled=False, empty_radar=True), "train")
-        writer.write(frame("00006", free_space_only=True), "train")
-        writer.write(frame("00007"), "val")
-    return path
+    frames = [(frame(f"{i:05d}"), "train") for i in range(1, 5)] + [
+        (frame("00005", labelled=False, empty_radar=True), "train"),
+        (frame("00006", free_space_only=True), "train"),
+        (frame("00007"), "val"),
+    ]
+    return write_root(tmp_path_factory.mktemp("waterscenes"), frames)
 
 
 def returns(radar_map: torch.Tensor) -> np.ndarray:
@@ -399,10 +397,7 @@ def test_bad_input_gets_a_clear_message(root: Path, tmp_path: Path) -> None:
         AugmentConfig.from_dict({"flip": 0.5})
     assert AugmentConfig.from_dict(AugmentConfig(translate=0.2).to_dict()) == AugmentConfig(translate=0.2)
 
-    broken = tmp_path / "broken"
-    with WaterScenesWriter(broken) as writer:
-        writer.write(frame("00001"), "train")
-        writer.write(frame("00002"), "train")
+    broken = write_root(tmp_path / "broken", [(frame("00001"), "train"), (frame("00002"), "train")])
     (broken / "radar_5_frames" / "00002.csv").unlink()
     with pytest.raises(FileNotFoundError, match=r"00002 \(radar_5\)"):
         WaterScenesDataset(broken, "train", radar_frames=5)

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import write_root
 
 from edge_runtime.waterscenes import formats
 from edge_runtime.waterscenes.formats import FormatError
@@ -85,11 +86,8 @@ def assert_same_frame(loaded: Sample, original: Sample) -> None:
 @pytest.fixture()
 def written(tmp_path: Path) -> tuple[Path, list[Sample]]:
     samples = [make_sample("00002", 2), make_sample("00010", 10, masks=False), make_sample("00001", 1)]
-    root = tmp_path / "ws"
     # a file order of the classes unlike SEMANTIC_CLASSES, so the reader must remap
-    with WaterScenesWriter(root, semantic_classes=SEMANTIC_CLASSES[::-1]) as writer:
-        for sample, split in zip(samples, ("train", "val", "train")):
-            writer.write(sample, split)
+    root = write_root(tmp_path / "ws", zip(samples, ("train", "val", "train")), semantic_classes=SEMANTIC_CLASSES[::-1])
     return root, samples
 
 

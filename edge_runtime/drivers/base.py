@@ -10,11 +10,11 @@ never take the radar down.
 from __future__ import annotations
 
 import time
-from typing import Literal, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 
-from edge_runtime.waterscenes.schema import RadarPoints
+from edge_runtime.waterscenes.schema import RadarPoints, radar_spherical
 
 SensorKind = Literal["camera", "radar"]
 
@@ -41,6 +41,9 @@ class SensorReading(NamedTuple):
 
 class Source(Protocol):
     counters: dict[str, int]
+
+    @classmethod
+    def from_config(cls, section: Any) -> "Source": ...  # its [camera] or [radar] section
 
     def open(self) -> None: ...
 
@@ -73,6 +76,21 @@ class SilenceWatch:
             raise SourceError(f"no valid frame from {self.what} for {silent_s:.1f} s (limit {self.after_s:g} s)")
 
 
+def wait_until_due(due_ns: int, timeout_s: float) -> int | None:
+    """Pace a recorded or simulated event to the monotonic clock: sleep until ``due_ns`` when it falls
+    within this read's ``timeout_s``, then return how late the event is (0 when on time, else the
+    nanoseconds it is overdue, for the source to re-stamp or re-anchor); None, after sleeping the
+    whole timeout, when it is not due yet. One read never blocks longer than its timeout."""
+    now_ns = time.monotonic_ns()
+    if due_ns > now_ns + timeout_s * 1e9:
+        time.sleep(timeout_s)
+        return None
+    if due_ns > now_ns:
+        time.sleep((due_ns - now_ns) / 1e9)
+        return 0
+    return now_ns - due_ns
+
+
 def radar_points_from_xyz(
     xyz: np.ndarray,
     doppler: np.ndarray,
@@ -81,24 +99,23 @@ def radar_points_from_xyz(
 ) -> RadarPoints:
     """Points given in the WaterScenes radar frame (X right, Y down, Z forward, metres) -> all columns.
 
-    range = |xyz|, azimuth = atan2(X, Z) (positive right), elevation = atan2(-Y, hypot(X, Z))
-    (positive up), degrees, as the synthetic radar and the dataset use. A live radar has no image
-    projection, object labels or ego-motion compensation: u, v, comp_height, comp_velocity are NaN,
-    label and instance -1.
+    Range, azimuth and elevation from ``radar_spherical``, as the synthetic radar and the dataset
+    have them. A live radar has no image projection, object labels or ego-motion compensation: u, v,
+    comp_height, comp_velocity are NaN, label and instance -1.
     """
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     n = len(xyz)
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    distance, azimuth, elevation = radar_spherical(xyz)
     return RadarPoints.from_columns(
         timestamp=np.full(n, timestamp, np.float64),
-        range=np.linalg.norm(xyz, axis=1),
+        range=distance,
         doppler=np.asarray(doppler, np.float64).reshape(n),
-        azimuth=np.degrees(np.arctan2(x, z)),
-        elevation=np.degrees(np.arctan2(-y, np.hypot(x, z))),
+        azimuth=azimuth,
+        elevation=elevation,
         power=np.asarray(power, np.float64).reshape(n),
-        x=x,
-        y=y,
-        z=z,
+        x=xyz[:, 0],
+        y=xyz[:, 1],
+        z=xyz[:, 2],
         label=np.full(n, -1.0),
         instance=np.full(n, -1.0),
     )

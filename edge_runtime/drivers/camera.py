@@ -143,7 +143,7 @@ class OpenCvCamera:
         """The source of a ``[camera]`` section with driver = "opencv"."""
         options = camera.opencv
         return cls(options.source, width=camera.width, height=camera.height, fps=options.fps,
-                   backend=options.backend, buffer_size=options.buffer_size)
+                   backend=options.backend, buffer_size=options.buffer_size, loop=options.loop)
 
     # --- the source interface ---------------------------------------------------------------
 

@@ -61,7 +61,7 @@ class RadarCsvReplay:
     def from_config(cls, radar: RadarConfig) -> RadarCsvReplay:
         """The source of a ``[radar]`` section with driver = "radar_csv"."""
         options = radar.radar_csv
-        return cls(options.path, speed=options.speed, loop=options.loop)
+        return cls(options.path, speed=options.speed, loop=options.loop, max_gap_s=options.max_gap_s)
 
     @property
     def folder(self) -> Path:

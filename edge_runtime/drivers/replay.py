@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from edge_runtime.config import CameraConfig
-from edge_runtime.drivers.base import SensorReading, SourceError
+from edge_runtime.drivers.base import SensorReading, SourceError, wait_until_due
 from edge_runtime.waterscenes import formats
 from edge_runtime.waterscenes.formats import FormatError
 from edge_runtime.waterscenes.reader import WaterScenes
@@ -64,6 +64,11 @@ class ReplaySource:
         self._times: dict[str, float] = {}
         self._ids: list[str] = []
         self._queue: deque[_Event] = deque()
+
+    @classmethod
+    def from_config(cls, camera: CameraConfig) -> "ReplaySource":
+        """The source of a ``[camera]`` section with driver = "replay" (it delivers the radar too)."""
+        return cls(camera)
 
     def open(self) -> None:
         try:
@@ -169,14 +174,10 @@ class ReplaySource:
             return []
         event = self._queue[0]
         due_ns = self._start_ns + int(event.due_s * 1e9)
-        now_ns = time.monotonic_ns()
-        if due_ns > now_ns + timeout_s * 1e9:
-            time.sleep(timeout_s)
+        late_ns = wait_until_due(due_ns, timeout_s)
+        if late_ns is None:
             return []
-        if due_ns > now_ns:
-            time.sleep((due_ns - now_ns) / 1e9)
-        else:
-            due_ns = now_ns  # late (a slow disk): stamped when it really became available
+        due_ns += late_ns  # late (a slow disk): stamped when it really became available
         self._queue.popleft()
         if event.kind == "camera":
             self.calibration = event.calib

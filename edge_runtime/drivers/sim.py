@@ -15,7 +15,7 @@ import time
 from collections.abc import Iterator
 
 from edge_runtime.config import CameraConfig
-from edge_runtime.drivers.base import SensorReading
+from edge_runtime.drivers.base import SensorReading, wait_until_due
 from edge_runtime.synth.world import SensorEvent, SynthConfig, SyntheticWorld
 from edge_runtime.waterscenes.schema import Calibration
 
@@ -46,6 +46,11 @@ class SimSource:
         self._pending: SensorEvent | None = None
         self._first_timestamp = 0.0
         self._anchor_ns = 0
+
+    @classmethod
+    def from_config(cls, camera: CameraConfig) -> "SimSource":
+        """The source of a ``[camera]`` section with driver = "sim" (it delivers the radar too)."""
+        return cls(camera)
 
     def open(self) -> None:
         self._scene = self.options.scene
@@ -78,15 +83,12 @@ class SimSource:
             self._pending = self._next_event()
         event = self._pending
         due_ns = self._anchor_ns + int((event.timestamp - self._first_timestamp) * 1e9)
-        now_ns = time.monotonic_ns()
-        if due_ns > now_ns + timeout_s * 1e9:
-            time.sleep(timeout_s)
+        late_ns = wait_until_due(due_ns, timeout_s)
+        if late_ns is None:
             return []
-        if due_ns > now_ns:
-            time.sleep((due_ns - now_ns) / 1e9)
-        elif now_ns - due_ns > self._late_ns:
-            self._anchor_ns += now_ns - due_ns
-            due_ns = now_ns
+        if late_ns > self._late_ns:  # more than a frame behind: re-anchor the clock, stamp it now
+            self._anchor_ns += late_ns
+            due_ns += late_ns
             self.counters["late_resyncs"] += 1
         self._pending = None
         data = event.image if event.kind == "camera" else event.radar

@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, replace
 
 from edge_runtime.config import RuntimeConfig
-from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, VesselPose
+from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
 from edge_runtime.mavlink.link import STREAM_KINDS, LinkUrl, link_fileno, mavlink, open_link, parse_link_url
 from edge_runtime.mavlink.sectors import SectorLayout, SectorMapper, SectorReading, detection_positions, is_fresh
 from edge_runtime.mavlink.signing import read_signing_key
@@ -65,8 +65,8 @@ class BridgeSettings:
 
 
 def settings_from_config(config: RuntimeConfig) -> BridgeSettings:
-    """Check the section before anything opens; ValueError naming the field (``usv-edge run`` may call
-    it at start-up, the bridge calls it again)."""
+    """Check the section before anything opens; ValueError naming the file and the field (``usv-edge
+    run``'s preflight calls it at start-up, the bridge calls it again)."""
     section = config.mavlink
     hfov = section.hfov_deg or config.camera.hfov_deg
     try:
@@ -74,9 +74,13 @@ def settings_from_config(config: RuntimeConfig) -> BridgeSettings:
                               min_distance_m=section.min_distance_m, max_distance_m=section.max_distance_m)
     except ValueError as error:
         raise ValueError(f"{config.origin}: [mavlink]: {error}") from None
-    key = read_signing_key(section.signing_key_file) if section.signing_key_file else None
-    return BridgeSettings(parse_link_url(section.url), section.source_system, section.source_component,
-                          section.rate_hz, layout, float(section.stale_ms), key, section.obstacle_3d)
+    try:  # both messages name their field (mavlink.url, mavlink.signing_key_file)
+        link = parse_link_url(section.url)
+        key = read_signing_key(section.signing_key_file) if section.signing_key_file else None
+    except ValueError as error:
+        raise ValueError(f"{config.origin}: {error}") from None
+    return BridgeSettings(link, section.source_system, section.source_component, section.rate_hz, layout,
+                          float(section.stale_ms), key, section.obstacle_3d)
 
 
 @dataclass(frozen=True)
@@ -129,7 +133,7 @@ class Bridge:
         self.frame: PerceptionFrame | None = None
         self.reading: SectorReading | None = None
         self.state = feed_state(None, 0, settings.stale_ms)
-        self.pose = VesselPose(0)
+        self.pose = PoseRecord(mono_ns=0)
         self._perception: LatestRing | None = None
         self._last_seq = -1
         self._next_ring_try = 0.0

@@ -1,10 +1,11 @@
 """The vessel's pose from the autopilot, and the obstacles' latitude and longitude from it.
 
 The bridge reads HEARTBEAT, ATTITUDE and GLOBAL_POSITION_INT and keeps the newest pose in the
-``vessel`` ring (JSON); the publisher adds it to the published detections with
-``georeference_detections``: a ``vessel_pose`` object and, per detection with a body position,
-``lat`` / ``lon``. Decoders ignore fields they do not know, so older dashboards keep working.
-A pose older than ``POSE_MAX_AGE_S`` is left out rather than placing obstacles where the vessel was.
+``vessel`` ring (a ``PoseRecord``, JSON); the publisher keeps one ``VesselPoseReader`` on that ring
+and adds the pose to the published detections with ``georeference_detections``: a ``vessel_pose``
+object and, per detection with a body position, ``lat`` / ``lon`` (``messages.decode_detections``
+reads them; older decoders ignore them). A pose older than ``POSE_MAX_AGE_S`` is left out rather
+than placing obstacles where the vessel was.
 
 Body frame: x forward, y right. Heading: degrees clockwise from true north. Positions use a local
 flat-earth step from the vessel (metres to degrees on the WGS-84 equator radius), accurate to well
@@ -15,35 +16,31 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+import time
+from dataclasses import asdict, dataclass, fields
 
+from edge_runtime.messages import VesselPose
 from edge_runtime.runtime.shm import LatestRing, ring_name
 
 EARTH_RADIUS_M = 6378137.0
 POSE_MAX_AGE_S = 2.0
 VESSEL_STREAM = "vessel"
 VESSEL_SLOT_BYTES = 4096
+ATTACH_RETRY_S = 1.0  # how often a reader looks for the vessel ring before the bridge created it
+PUBLISHED_FIELDS = tuple(f.name for f in fields(VesselPose))
 
 
 @dataclass(frozen=True)
-class VesselPose:
-    """Where the autopilot says the vessel is (fields None until the autopilot has sent them)."""
+class PoseRecord(VesselPose):
+    """The bridge's record in the vessel ring: the pose, and when its newest value arrived."""
 
     mono_ns: int  # our monotonic time when the newest of these values arrived
-    lat_deg: float | None = None
-    lon_deg: float | None = None
-    alt_m: float | None = None  # above mean sea level
-    heading_deg: float | None = None  # clockwise from true north
-    roll_deg: float | None = None
-    pitch_deg: float | None = None
-    ground_speed_mps: float | None = None
-    autopilot_system: int | None = None  # system id of the autopilot heard
 
     def to_json(self) -> bytes:
         return json.dumps(asdict(self), separators=(",", ":")).encode()
 
     @classmethod
-    def from_json(cls, payload: bytes) -> "VesselPose":
+    def from_json(cls, payload: bytes) -> "PoseRecord":
         return cls(**json.loads(payload))
 
 
@@ -59,12 +56,12 @@ def body_to_latlon(pose: VesselPose, x_m: float, y_m: float) -> tuple[float, flo
     return lat, lon
 
 
-def georeference_detections(detections_json: bytes, pose: VesselPose | None, now_ns: int) -> bytes:
+def georeference_detections(detections_json: bytes, pose: PoseRecord | None, now_ns: int) -> bytes:
     """The detections message with ``vessel_pose`` (null without a fresh pose) and per-detection
     ``lat``/``lon`` (null where unknown) added; everything else unchanged."""
     message = json.loads(detections_json)
     fresh = pose is not None and now_ns - pose.mono_ns <= POSE_MAX_AGE_S * 1e9
-    message["vessel_pose"] = {k: v for k, v in asdict(pose).items() if k != "mono_ns"} if fresh else None
+    message["vessel_pose"] = {name: getattr(pose, name) for name in PUBLISHED_FIELDS} if fresh else None
     for detection in message.get("detections", []):
         position = detection.get("position_body_m")
         place = body_to_latlon(pose, *position) if fresh and position is not None else None
@@ -72,16 +69,41 @@ def georeference_detections(detections_json: bytes, pose: VesselPose | None, now
     return json.dumps(message, separators=(",", ":")).encode()
 
 
-def read_vessel_pose(instance: str) -> VesselPose | None:
-    """The newest pose the bridge wrote (None: no bridge, no autopilot heard yet, or unreadable)."""
-    try:
-        with LatestRing(ring_name(instance, VESSEL_STREAM)) as ring:
-            record = ring.latest()
-    except (FileNotFoundError, ValueError):
-        return None
-    if record is None:
-        return None
-    try:
-        return VesselPose.from_json(record.payload)
-    except (ValueError, TypeError):
-        return None
+class VesselPoseReader:
+    """One long-lived reader of the vessel ring: attaches when the ring appears (the bridge may start
+    after the reader, or be disabled), then keeps it open and decodes a record only when it is new."""
+
+    def __init__(self, instance: str) -> None:
+        self.name = ring_name(instance, VESSEL_STREAM)
+        self._ring: LatestRing | None = None
+        self._next_attach = 0.0
+        self._seq = -1
+        self._pose: PoseRecord | None = None
+
+    def latest(self) -> PoseRecord | None:
+        """The newest pose the bridge wrote (None: no bridge, no autopilot heard yet, or unreadable)."""
+        if self._ring is None and time.monotonic() >= self._next_attach:
+            self._next_attach = time.monotonic() + ATTACH_RETRY_S
+            try:
+                self._ring = LatestRing(self.name)
+            except (FileNotFoundError, ValueError):
+                return None
+        record = self._ring.latest(self._seq) if self._ring is not None else None
+        if record is not None:
+            self._seq = record.stamp.seq
+            try:
+                self._pose = PoseRecord.from_json(record.payload)
+            except (ValueError, TypeError):
+                self._pose = None
+        return self._pose
+
+    def close(self) -> None:
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
+
+    def __enter__(self) -> "VesselPoseReader":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

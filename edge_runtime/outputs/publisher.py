@@ -1,8 +1,10 @@
 """The zenoh publisher process: everything the runtime tells the world goes out from here
 (topics.py lists the keys; docs/interfaces.md documents them).
 
-- ``detections`` and ``drivable_grid``: the two parts of each ``perception`` ring record, sent
-  as they are (no re-encoding), as soon as the record appears;
+- ``detections`` and ``drivable_grid``: the two parts of each ``perception`` ring record, as soon
+  as the record appears: the grid as it is, the detections with the vessel's pose and each
+  detection's latitude and longitude added (``mavlink.geo.georeference_detections``, from the
+  MAVLink bridge's ``vessel`` ring; ``vessel_pose`` null while no fresh pose is there);
 - ``preview``: at ``[outputs] preview_hz``, the camera frame the newest detections came from
   (the newest frame when that one has left the ring), boxes and ranges drawn, JPEG;
 - ``status``: at ``[outputs] status_hz``, every component's health record (``read_health``) folded
@@ -26,6 +28,7 @@ from edge_runtime import __version__
 from edge_runtime import topics
 from edge_runtime.config import RuntimeConfig, as_dict
 from edge_runtime.drivers.records import RecordError, decode_camera
+from edge_runtime.mavlink.geo import VesselPoseReader, georeference_detections
 from edge_runtime.messages import (
     ComponentStatus,
     DetectionsMsg,
@@ -172,11 +175,13 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
     try:
         with open_session(config.zenoh) as session:
             outputs = _Outputs(session, prefix)
+            poses = VesselPoseReader(instance)  # the bridge may start later, or not at all
             log.info("publisher: serving %s/{%s} on %s", prefix, ",".join(t.suffix for t in topics.TOPICS),
                      ",".join(config.zenoh.listen) or "no listen endpoint")
             try:
-                _loop(config, instance, health, outputs, info, specs)
+                _loop(config, instance, health, outputs, poses, info, specs)
             finally:
+                poses.close()
                 outputs.close()
     except Exception as error:
         health.set_state("failed", f"{type(error).__name__}: {error}")
@@ -185,8 +190,8 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
         health.close()
 
 
-def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs: _Outputs, info: bytes,
-          specs: list[ProcessSpec]) -> None:
+def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs: _Outputs, poses: VesselPoseReader,
+          info: bytes, specs: list[ProcessSpec]) -> None:
     perception_name, camera_name = ring_name(instance, "perception"), ring_name(instance, "camera")
     perception: LatestRing | None = None
     camera: LatestRing | None = None
@@ -214,7 +219,8 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
                 health.count("bad_perception_records")
                 log.warning("publisher: skipped perception record %d: %s", record.stamp.seq, error)
             else:
-                outputs.put("detections", detections_part)
+                outputs.put("detections", georeference_detections(detections_part, poses.latest(),
+                                                                  time.monotonic_ns()))
                 outputs.put("drivable_grid", grid_part)
                 health.tick("detections")
         outputs.answer_queries(info)

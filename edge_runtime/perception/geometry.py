@@ -64,7 +64,8 @@ class CameraGeometry:
     def from_mounting(cls, image_size: tuple[int, int], hfov_deg: float, height_m: float, pitch_deg: float,
                       radar_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> "CameraGeometry":
         """An ideal camera (principal point at the image centre, square pixels) with a level radar
-        at ``radar_offset_m`` (level frame: right, down, forward) from it."""
+        at ``radar_offset_m`` (level frame: right, down, forward) from it; the synthetic world's
+        camera (``synth.camera.CameraRig``) is this geometry too."""
         if not 1.0 <= hfov_deg <= 179.0:
             raise ValueError(f"camera hfov_deg must lie in 1..179 degrees, got {hfov_deg}")
         w, h = image_size

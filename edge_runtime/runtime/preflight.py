@@ -1,8 +1,10 @@
 """Start-up checks, before anything is spawned: a runtime that cannot work must not start half-way.
 
-A missing or corrupt model, a replay folder that is not there or a calibration file that does not
-parse would otherwise surface as a process crashing and being restarted forever; here they stop
-`usv-edge run` with one message that names the file, the field and how to fix it.
+A missing or corrupt model, a replay folder that is not there, a calibration file that does not
+parse or a ``[mavlink]`` section the bridge would refuse (link URL, sector layout, signing key file)
+would otherwise surface as a process crashing and being restarted forever, or as a bridge that stays
+down while the rest runs; here they stop `usv-edge run` with one message that names the file, the
+field and how to fix it.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def check_model(config: RuntimeConfig, from_option: bool = False) -> ModelMetada
 
 
 def check_files(config: RuntimeConfig) -> None:
-    """Files and folders the configured drivers and outputs need."""
+    """Files and folders the configured drivers need (the signing key file: ``check_mavlink``)."""
     from edge_runtime.waterscenes.formats import FormatError, read_calib
 
     needed: list[tuple[str, str, bool]] = []  # (dotted field, path, is a folder)
@@ -57,8 +59,6 @@ def check_files(config: RuntimeConfig) -> None:
         needed.append(("camera.replay.path", config.camera.replay.path, True))
     if config.radar.driver == "radar_csv":
         needed.append(("radar.radar_csv.path", config.radar.radar_csv.path, True))
-    if config.mavlink.enabled and config.mavlink.signing_key_file:
-        needed.append(("mavlink.signing_key_file", config.mavlink.signing_key_file, False))
     for dotted, text, folder in needed:
         path = Path(text)
         if not (path.is_dir() if folder else path.is_file()):
@@ -70,6 +70,19 @@ def check_files(config: RuntimeConfig) -> None:
             raise StartupError(f"{config.origin}: camera.calib: {error}") from None
 
 
+def check_mavlink(config: RuntimeConfig) -> None:
+    """The bridge's own check of ``[mavlink]`` (link URL, sector layout, signing key), when it is enabled."""
+    if not config.mavlink.enabled:
+        return
+    from edge_runtime.mavlink.bridge import settings_from_config
+
+    try:
+        settings_from_config(config)
+    except ValueError as error:
+        raise StartupError(str(error)) from None
+
+
 def preflight(config: RuntimeConfig, model_from_option: bool = False) -> ModelMetadata:
     check_files(config)
+    check_mavlink(config)
     return check_model(config, model_from_option)

@@ -7,15 +7,21 @@ Frames (all X right, Y down, Z forward, metres):
 - radar: level shifted by ``radar_offset_m`` (the radar is mounted level, near the camera).
 
 Pixel (i, j) covers [i, i+1) x [j, j+1); the principal point is the image centre.
+
+The intrinsics, the pitch and the radar extrinsics are the runtime's own
+(``perception.geometry.CameraGeometry.from_mounting``), so the calibration the synthetic world
+writes is, by construction, the one perception would derive from the same mounting.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
+from edge_runtime.perception.geometry import CameraGeometry
 from edge_runtime.waterscenes.schema import Calibration
 
 
@@ -40,21 +46,24 @@ class CameraRig:
         if self.radar_offset_m[1] >= self.height_m:
             raise ValueError("the radar offset puts the radar under the water: reduce radar_offset_m[1]")
 
+    @cached_property
+    def geometry(self) -> CameraGeometry:
+        """This mounting as the runtime's camera geometry (intrinsics, pitch, radar extrinsics)."""
+        return CameraGeometry.from_mounting((self.width, self.height), self.hfov_deg, self.height_m, self.pitch_deg,
+                                            self.radar_offset_m)
+
     @property
     def focal_px(self) -> float:
-        return self.width / 2.0 / math.tan(math.radians(self.hfov_deg) / 2.0)
+        return self.geometry.focal_px
 
     @property
     def K(self) -> np.ndarray:
-        f = self.focal_px
-        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+        return self.geometry.K
 
     @property
     def R_camera_level(self) -> np.ndarray:
         """Rotation taking level-frame vectors into the (pitched) camera frame."""
-        p = math.radians(self.pitch_deg)
-        c, s = math.cos(p), math.sin(p)
-        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        return self.geometry.R_camera_level
 
     @property
     def radar_height_m(self) -> float:
@@ -62,11 +71,7 @@ class CameraRig:
 
     def calibration(self) -> Calibration:
         """``Calibration(T_camera_radar, P)`` in the dataset's convention: uvw = P @ T @ xyz1."""
-        T = np.eye(4)
-        T[:3, :3] = self.R_camera_level
-        T[:3, 3] = self.R_camera_level @ np.asarray(self.radar_offset_m, np.float64)
-        P = np.hstack([self.K, np.zeros((3, 1))])
-        return Calibration(T, P)
+        return self.geometry.calibration
 
     def radar_position(self, ego_xz: tuple[float, float]) -> np.ndarray:
         """World position of the radar origin when the camera is above ``ego_xz``."""
@@ -76,20 +81,10 @@ class CameraRig:
     def camera_position(self, ego_xz: tuple[float, float]) -> np.ndarray:
         return np.array([ego_xz[0], -self.height_m, ego_xz[1]])
 
-    def pixel_rays_level(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Level-frame ray directions (..., 3) through continuous pixel coordinates u, v."""
-        f = self.focal_px
-        x, y = (u - self.width / 2.0) / f, (v - self.height / 2.0) / f
-        cam = np.stack(np.broadcast_arrays(x, y, np.ones_like(x)), -1)
-        return cam @ self.R_camera_level  # R^T applied to row vectors
-
     def water_hits(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Level-frame (X, Z) where the rays through (u, v) meet the water; NaN above the horizon."""
-        ray = self.pixel_rays_level(u, v)
-        down = ray[..., 1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(down > 1e-9, self.height_m / down, np.nan)
-        return ray[..., 0] * t, ray[..., 2] * t
+        forward, right = self.geometry.pixels_to_water(u, v)  # body x forward = level Z, y right = level X
+        return right, forward
 
     @property
     def horizon_row(self) -> float:

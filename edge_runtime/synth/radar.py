@@ -21,7 +21,7 @@ import numpy as np
 from edge_runtime.preprocess.projection import project_to_image
 from edge_runtime.synth.camera import CameraRig
 from edge_runtime.synth.scene import Scene
-from edge_runtime.waterscenes.schema import Calibration, RadarPoints
+from edge_runtime.waterscenes.schema import Calibration, RadarPoints, radar_spherical
 
 
 @dataclass(frozen=True)
@@ -64,13 +64,6 @@ def _empty() -> _Returns:
     return _Returns(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
 
 
-def _spherical(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    rng_m = np.linalg.norm(xyz, axis=1)
-    az = np.degrees(np.arctan2(xyz[:, 0], xyz[:, 2]))
-    el = np.degrees(np.arctan2(-xyz[:, 1], np.hypot(xyz[:, 0], xyz[:, 2])))
-    return rng_m, az, el
-
-
 def _cartesian(r: np.ndarray, az_deg: np.ndarray, el_deg: np.ndarray) -> np.ndarray:
     az, el = np.radians(az_deg), np.radians(el_deg)
     return np.column_stack([r * np.cos(el) * np.sin(az), -r * np.sin(el), r * np.cos(el) * np.cos(az)])
@@ -84,7 +77,7 @@ def _object_returns(scene: Scene, t: float, origin: np.ndarray, spec: RadarSpec,
     for obj in scene.objects:
         parts = obj.world_parts(t)
         verts = np.vstack(parts) - origin
-        r, az, el = _spherical(verts)
+        r, az, el = radar_spherical(verts)
         extents.append((float(np.linalg.norm(verts.mean(0))), az.min(), az.max(), el.min(), el.max()))
         centre_range = extents[-1][0]
         lam = spec.object_density * math.sqrt(obj.model.rcs_m2) * 40.0 / max(centre_range, 10.0)
@@ -107,7 +100,7 @@ def _object_returns(scene: Scene, t: float, origin: np.ndarray, spec: RadarSpec,
     for i, (obj, world, vel, power) in enumerate(items):
         if len(world) == 0:
             continue
-        r, az, el = _spherical(world - origin)
+        r, az, el = radar_spherical(world - origin)
         hidden = np.zeros(len(world), bool)
         for j, (rj, a0, a1, e0, e1) in enumerate(extents):
             if j != i and rj < extents[i][0]:
@@ -184,7 +177,7 @@ def measure(scene: Scene, t: float, timestamp: float, rig: CameraRig, calib: Cal
         parts.append(_false_alarms(origin, spec, rain_rng or rng, spec.rain_clutter * rain, 25.0))
     returns = _Returns.join(parts)
     rel = returns.world - origin
-    r, az, el = _spherical(rel)
+    r, az, el = radar_spherical(rel)
     direction = rel / np.maximum(r, 1e-9)[:, None]
     radial_abs = (returns.velocity * direction).sum(1)
     radial_rel = ((returns.velocity - ego_velocity) * direction).sum(1)
@@ -232,7 +225,7 @@ def accumulate(frames: list[RadarPoints], frame_times: list[float], scene: Scene
         cols = points.columns
         dz = scene.ego_speed * (t - t_now)  # the radar was this far behind: points were that much farther
         xyz = np.stack([data[:, cols.index(c)] for c in ("x", "y", "z")], 1) + [0.0, 0.0, dz]
-        r, az, el = _spherical(xyz)
+        r, az, el = radar_spherical(xyz)
         uv, _ = project_to_image(calib, xyz)
         for name, values in (("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2]), ("range", r), ("azimuth", az),
                              ("elevation", el), ("u", uv[:, 0]), ("v", uv[:, 1])):

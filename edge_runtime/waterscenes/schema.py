@@ -39,6 +39,15 @@ WATERWAY = ("river", "lake", "canal", "moat")
 IMAGE_SIZE = (1920, 1080)  # (width, height) of the real dataset's camera
 
 
+def radar_spherical(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Range (m), azimuth and elevation (degrees) of radar-frame points (N, 3), as the CSV columns hold
+    them: range = |xyz|, azimuth = atan2(X, Z) (positive right), elevation = atan2(-Y, hypot(X, Z))
+    (positive up). One definition for live radars and the synthetic one, so they cannot disagree."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return np.linalg.norm(xyz, axis=1), np.degrees(np.arctan2(x, z)), np.degrees(np.arctan2(-y, np.hypot(x, z)))
+
+
 @dataclass
 class RadarPoints:
     """Radar returns as one float64 array, one row per point.
