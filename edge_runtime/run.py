@@ -9,8 +9,12 @@ import dataclasses
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from edge_runtime.config import ConfigError, RuntimeConfig, load_config
+
+if TYPE_CHECKING:  # imported lazily at run time: `usv-edge --help` stays fast
+    from edge_runtime.runtime.supervisor import Supervisor
 
 log = logging.getLogger("usv-edge")
 

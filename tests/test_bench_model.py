@@ -11,20 +11,8 @@ from pathlib import Path
 import pytest
 
 from edge_runtime import cli as edge_cli
-from training import cli as train_cli
 
-MODEL, SEED = "asy-vrnet-nano", 0
 STAGES = ("preprocess_ms", "inference_ms", "postprocess_ms", "total_ms")
-
-
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's shared small export (see tests/test_export.py, which builds the identical file)."""
-    path = tmp_path_factory.getbasetemp() / f"{MODEL}-64x64-seed{SEED}.onnx"
-    if not path.exists():
-        assert train_cli.main(["export", "--untrained", MODEL, "--size", "64x64", "--seed", str(SEED),
-                               "--out", str(path)]) == 0
-    return path
 
 
 def test_bench_model_json_side_by_side(exported: Path, tmp_path: Path) -> None:

@@ -28,17 +28,6 @@ from training.export.export import build_metadata, untrained_network
 MODEL, SIZE, SEED = "asy-vrnet-nano", (64, 64), 0
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One export per session, shared through the session's base temp folder with the other test
-    modules of the export (they build the identical file): the dynamo export takes most of a minute."""
-    path = tmp_path_factory.getbasetemp() / f"{MODEL}-64x64-seed{SEED}.onnx"
-    if not path.exists():
-        assert train_cli.main(["export", "--untrained", MODEL, "--size", "64x64", "--seed", str(SEED),
-                               "--out", str(path)]) == 0
-    return path
-
-
 def torch_reference(network: torch.nn.Module, image_bgr: np.ndarray, revp: np.ndarray) -> tuple[np.ndarray, ...]:
     """What evaluation computes, written out here independently of the export's wrapper."""
     rgb = torch.from_numpy(image_bgr[..., ::-1].transpose(2, 0, 1).copy())[None]
@@ -160,7 +149,6 @@ def test_export_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.Captu
     assert train_cli.main(["export", "--untrained", MODEL, "--size", "100x64", "--out", str(tmp_path / "m.onnx")]) == 2
     assert "multiples of 32" in capsys.readouterr().err
     assert not (tmp_path / "m.onnx").exists()
-
 
 
 def test_exported_graph_stores_each_constant_once_without_debug_records(exported: Path) -> None:

@@ -26,19 +26,8 @@ from edge_runtime.model_metadata import KEY_PREFIX, MetadataError, ModelMetadata
 from edge_runtime.preprocess.revp import RevpConfig
 from edge_runtime.synth.world import SynthConfig, SyntheticWorld
 from edge_runtime.waterscenes.schema import DETECTION_CLASSES, SEMANTIC_CLASSES
-from training import cli as train_cli
 
-MODEL, SEED = "asy-vrnet-nano", 0
-
-
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's shared small export (see tests/test_export.py, which builds the identical file)."""
-    path = tmp_path_factory.getbasetemp() / f"{MODEL}-64x64-seed{SEED}.onnx"
-    if not path.exists():
-        assert train_cli.main(["export", "--untrained", MODEL, "--size", "64x64", "--seed", str(SEED),
-                               "--out", str(path)]) == 0
-    return path
+MODEL = "asy-vrnet-nano"
 
 
 def metadata(**changes: object) -> ModelMetadata:

@@ -15,19 +15,9 @@ from edge_runtime.model_metadata import ModelMetadata
 from training import cli as train_cli
 from training.export.quantize import QuantizeError, calibration_indices, chunk_size, tail_nodes
 
-MODEL, SEED = "asy-vrnet-nano", 0
+MODEL = "asy-vrnet-nano"
 SEG_BIAS = "network.segmentation_head.classify.bias"
 WATER = 8  # index of "water" in SEMANTIC_CLASSES
-
-
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's shared small export (see tests/test_export.py, which builds the identical file)."""
-    path = tmp_path_factory.getbasetemp() / f"{MODEL}-64x64-seed{SEED}.onnx"
-    if not path.exists():
-        assert train_cli.main(["export", "--untrained", MODEL, "--size", "64x64", "--seed", str(SEED),
-                               "--out", str(path)]) == 0
-    return path
 
 
 @pytest.fixture(scope="module")
