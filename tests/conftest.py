@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import untrained_model
 
 
 @pytest.fixture(scope="session")
@@ -17,3 +18,11 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert train_cli.main(["export", "--untrained", "asy-vrnet-nano", "--size", "64x64", "--seed", "0",
                            "--out", str(path)]) == 0
     return path
+
+
+@pytest.fixture(scope="session")
+def model_path(pytestconfig: pytest.Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The random-weights nano of `untrained_model`, cached across sessions by pytest's cache."""
+    cache = pytestconfig.cache  # None with -p no:cacheprovider: then once per session
+    folder = Path(cache.mkdir("usv-edge-test-model")) if cache is not None else tmp_path_factory.getbasetemp()
+    return untrained_model(folder)

@@ -1,7 +1,7 @@
 """End to end, as on the vessel: `usv-train synth` writes a small WaterScenes dataset, the
 supervisor runs the replay driver, perception (a real exported model) and the publisher as OS
 processes, and a zenoh peer on loopback checks what arrives: schemas, stamps, sequences, status.
-With the bundled trained demo model present, the detections must also match the replayed labels."""
+With the bundled trained demo model, the detections must also match the replayed labels."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_outputs_zenoh import subscriber_session
-from test_perception_process import model_path, free_port, new_instance, runtime_config  # noqa: F401
+
+from helpers import free_port, new_instance, runtime_config, subscriber_session
 
 from edge_runtime.config import BUNDLED_MODEL
 from edge_runtime.messages import DetectionsMsg, decode_detections, decode_grid, decode_status
@@ -24,6 +24,8 @@ from edge_runtime.waterscenes.reader import WaterScenes
 
 FRAMES = 6
 RATE_HZ = 4.0
+MIN_HEIGHT_PX = 32  # label height in the 640x360 frame the model must resolve
+MIN_RECALL, MIN_PRECISION = 0.35, 0.6  # measured 14/26 and 17/19 (docs/models.md); a misplaced box or class scores ~0
 
 
 @pytest.fixture(scope="module")
@@ -111,21 +113,28 @@ def test_replay_through_the_runtime_arrives_well_formed(model_path: Path, datase
     assert final.components["perception"].latency_ms["inference"]["p50"] > 0
 
 
-@pytest.mark.skipif(not BUNDLED_MODEL.is_file(), reason=f"no bundled trained model at {BUNDLED_MODEL} yet")
 def test_bundled_model_detects_the_replayed_objects(dataset: Path) -> None:
+    """The trained demo model through the whole runtime finds the replayed frames' objects where it
+    can resolve them: objects at least 32 px tall in the camera frame (16 px in the 320x192 input),
+    matched with IoU >= 0.5 and the right class. Its val scores (docs/models.md) bound what to ask."""
     received, _, _ = _replay(BUNDLED_MODEL, dataset, 150, lambda d, s: len(d) >= 2 * FRAMES)
     scenes = WaterScenes(dataset)
     ids = scenes.ids()
-    matched = labelled = predicted = 0
+    matched = labelled = predicted = correct = 0
     for message, _ in received:
         labels = scenes.load(ids[message.camera_seq % len(ids)], with_image=False).boxes  # replay plays frames in order, looping
         boxes = np.array([d.box_xyxy for d in message.detections], np.float64).reshape(-1, 4)
         classes = np.array([d.class_id for d in message.detections])
-        labelled += len(labels)
-        predicted += len(boxes)
-        for box, class_id in zip(labels.xyxy.astype(np.float64), labels.classes):
+        truth = labels.xyxy.astype(np.float64)
+        resolvable = truth[:, 3] - truth[:, 1] >= MIN_HEIGHT_PX
+        labelled += int(resolvable.sum())
+        for box, class_id in zip(truth[resolvable], labels.classes[resolvable]):
             same = classes == class_id
             matched += bool(same.any() and iou_one_to_many(box, boxes[same]).max() >= 0.5)
-    assert labelled > 0
-    assert matched / labelled >= 0.5, f"recall {matched}/{labelled}"
-    assert matched / max(predicted, 1) >= 0.5, f"precision {matched}/{predicted}"
+        for box, class_id in zip(boxes, classes):  # a detection is right if it matches any label of its class
+            same = labels.classes == class_id
+            correct += bool(same.any() and iou_one_to_many(box, truth[same]).max() >= 0.5)
+        predicted += len(boxes)
+    assert labelled > 0 and predicted > 0
+    assert matched / labelled >= MIN_RECALL, f"recall {matched}/{labelled}"
+    assert correct / predicted >= MIN_PRECISION, f"precision {correct}/{predicted}"

@@ -105,6 +105,8 @@ def test_frame_subsets_and_small_objects() -> None:
     assert overall.map50_95 == pytest.approx(51 / 101)
     assert overall.map50_95_small == pytest.approx(1.0)  # the 20x20 box is COCO small, and found
     assert overall.map50_small == pytest.approx(1.0)
+    assert overall.map50_large == pytest.approx(0.0)  # 100x100 >= 96^2: large, and missed
+    assert math.isnan(overall.map50_medium)  # no object between 32^2 and 96^2
 
 
 def test_nothing_to_measure_is_nan_and_bad_classes_are_refused() -> None:

@@ -6,105 +6,29 @@ and health a perception process would (real rings, real HealthReporter)."""
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import zenoh
-from test_perception_process import model_path, free_port, new_instance, runtime_config, specs, wait_until  # noqa: F401
+from helpers import running_publisher, specs, subscriber_session, wait_until
 
 from edge_runtime import topics
-from edge_runtime.config import RuntimeConfig
-from edge_runtime.drivers.records import CameraFrame, camera_record_bytes, encode_camera
 from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
 from edge_runtime.messages import (
-    Detection, DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
-    encode_detections, encode_perception,
+    DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
 )
 from edge_runtime.outputs.publisher import build_status
-from edge_runtime.outputs.zenoh_session import zenoh_config
-from edge_runtime.perception.grid import GridSpec
-from edge_runtime.perception.process import PERCEPTION_SLOTS, perception_slot_bytes
-from edge_runtime.runtime.health import HealthReporter, read_health
-from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
+from edge_runtime.runtime.health import read_health
+from edge_runtime.runtime.shm import LatestRing, ring_name
 from edge_runtime.runtime.stamps import Stamp
-from edge_runtime.runtime.supervisor import Supervisor
-
-
-@dataclass
-class RunningPublisher:
-    """A publisher process and the perception side played by the test."""
-
-    instance: str
-    port: int
-    config: RuntimeConfig
-    perception: LatestRing
-    camera: LatestRing
-    health: HealthReporter
-    seq: int = 0
-    written: dict[int, bytes] = field(default_factory=dict)
-
-    @property
-    def prefix(self) -> str:
-        return self.config.zenoh.prefix
-
-    def write(self, degraded: list[str] | None = None) -> DetectionsMsg:
-        """One camera frame and the perception record made of it."""
-        stamp = Stamp.now(self.seq)
-        image = np.full((self.config.camera.height, self.config.camera.width, 3), (90, 80, 60), np.uint8)
-        self.camera.write(encode_camera(CameraFrame(stamp, image, "test")), stamp)
-        detections = DetectionsMsg(
-            self.seq, TimeStamp(stamp.mono_ns, stamp.wall_ns), self.seq, [self.seq], {"total": 12.5}, degraded or [],
-            [Detection(4, "boat", 0.9, (100.0, 150.0, 220.0, 210.0), 31.5, -6.0, -1.0, 0.5, (31.33, -3.29), "radar", 7)],
-        )
-        cells = np.zeros((GridSpec().rows, GridSpec().cols), np.uint8)
-        cells[:, self.seq % 200] = 2
-        grid = GridSpec().message(self.seq, detections.stamp, cells)
-        self.perception.write(encode_perception(detections, grid), stamp)
-        self.written[self.seq] = encode_detections(detections)
-        self.health.tick("frames")
-        self.health.set_state("degraded" if degraded else "ok", ", ".join(degraded or []))
-        self.health.beat()
-        self.seq += 1
-        return detections
-
-    def write_garbage(self) -> None:
-        self.perception.write(b"\x05\x00\x00\x00junk!", Stamp.now(self.seq))
-        self.seq += 1
-
-
-@contextlib.contextmanager
-def running_publisher(model: Path) -> Iterator[tuple[RunningPublisher, Supervisor]]:
-    instance, port = new_instance(), free_port()
-    config = runtime_config(model, port, outputs={"preview_width": 320, "preview_hz": 4.0, "status_hz": 4.0})
-    cam = config.camera
-    perception = LatestRing(ring_name(instance, "perception"), perception_slot_bytes(GridSpec()), PERCEPTION_SLOTS,
-                            create=True)
-    camera = LatestRing(ring_name(instance, "camera"), camera_record_bytes(cam.width, cam.height), 4, create=True)
-    health = HealthReporter(instance, "perception")
-    supervisor = Supervisor(config, instance, specs("publisher"))
-    try:
-        supervisor.start()
-        yield RunningPublisher(instance, port, config, perception, camera, health), supervisor
-    finally:
-        supervisor.stop()
-        for ring in (perception, camera):
-            ring.close()
-        health.close()
-        unlink_instance(instance)
-
-
-def subscriber_session(port: int) -> zenoh.Session:
-    """A peer that keeps trying to reach the publisher (which may still be starting)."""
-    return zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"]))
 
 
 def test_publisher_serves_every_topic_over_zenoh(model_path: Path) -> None:

@@ -1,22 +1,14 @@
 """The perception process for real: spawned by the supervisor, fed through real shared-memory rings
 by this test acting as the sensor drivers, running a real exported model. Its degraded modes
-(radar lost, camera lost) and its refusal of a model that contradicts the configuration.
-
-Also home of the helpers the other runtime tests share: the exported test model, free ports,
-instance names and configurations."""
+(radar lost, camera lost) and its refusal of a model that contradicts the configuration."""
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import os
-import socket
 import time
-import uuid
 from pathlib import Path
 
 import pytest
+from helpers import free_port, new_instance, runtime_config, specs, wait_until
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
 from edge_runtime.drivers.records import (
@@ -27,89 +19,10 @@ from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.perception import process as perception_process
 from edge_runtime.perception.process import ModelMismatch, check_model
 from edge_runtime.runtime.health import read_health
-from edge_runtime.runtime.processes import PROCESSES
 from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.runtime.supervisor import Supervisor
 from edge_runtime.synth.world import SynthConfig, SyntheticWorld
-
-ROOT = Path(__file__).resolve().parents[1]
-MODEL_INPUT = (256, 256)  # the smallest size the model takes: the fastest test model
-# what decides the exported graph: a change to any of these re-exports the cached test model
-MODEL_SOURCES = ("training/model", "training/export", "training/decode.py", "training/data/normalize.py",
-                 "training/engine/config.py", "training/engine/checkpoint.py", "edge_runtime/inference.py",
-                 "edge_runtime/model_metadata.py", "edge_runtime/preprocess/revp.py")
-
-
-# --------------------------------------------------------------------------- shared helpers
-
-
-@functools.cache
-def untrained_model(cache_dir: Path) -> Path:
-    """A random-weights ASY-VRNet nano exported by `usv-train export`'s code, cached by the hash of
-    the code that makes it (exporting takes a minute and a half on two cores)."""
-    digest = hashlib.sha256()
-    for name in MODEL_SOURCES:
-        for path in sorted((ROOT / name).rglob("*.py")) if (ROOT / name).is_dir() else [ROOT / name]:
-            digest.update(path.read_bytes())
-    path = cache_dir / f"asy-vrnet-nano-untrained-{digest.hexdigest()[:16]}.onnx"
-    if not path.exists():
-        from training.export.export import export_untrained
-
-        for stale in cache_dir.glob("asy-vrnet-nano-untrained-*.onnx"):  # made by older code
-            stale.unlink()
-        export_untrained("asy-vrnet-nano", path, input_size=MODEL_INPUT, seed=0, verify_frames=1)
-    return path
-
-
-@pytest.fixture(scope="module")
-def model_path(pytestconfig: pytest.Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cache = pytestconfig.cache  # None with -p no:cacheprovider: then once per session
-    folder = Path(cache.mkdir("usv-edge-test-model")) if cache is not None else tmp_path_factory.getbasetemp()
-    return untrained_model(folder)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def new_instance() -> str:
-    return f"t{os.getpid()}_{uuid.uuid4().hex[:8]}"
-
-
-def runtime_config(model: Path, port: int, **sections: dict) -> RuntimeConfig:
-    """A loopback configuration: zenoh peer on ``port``, multicast off, no MAVLink, the test model;
-    ``sections`` (e.g. ``outputs={"preview_hz": 4.0}``) override or add keys."""
-    tables = {
-        "vessel": {"name": "test-vessel"},
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False},
-        "perception": {"model": str(model), "threads": 2},
-        "outputs": {"preview_hz": 2.0, "status_hz": 2.0},
-        "mavlink": {"enabled": False},
-        "supervisor": {"startup_timeout_s": 120.0},
-    }
-    for name, values in sections.items():
-        tables.setdefault(name.replace("__", "."), {}).update(values)
-    text = "\n".join(f"[{name}]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in values.items())
-                     for name, values in tables.items())
-    return config_from_toml(text, "test.toml")
-
-
-def specs(*names: str) -> list:
-    return [spec for spec in PROCESSES if spec.name in names]
-
-
-def wait_until(condition, timeout_s: float, what: str, step_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        result = condition()
-        if result:
-            return result
-        time.sleep(step_s)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
-
 
 # --------------------------------------------------------------------------- model checks
 

@@ -13,9 +13,13 @@ import uuid
 from pathlib import Path
 
 import pytest
+from helpers import free_port, subscriber_session
 
+from edge_runtime import config as config_module
 from edge_runtime.cli import main as usv_edge
 from edge_runtime.config import config_from_toml
+from edge_runtime.messages import decode_detections
+from edge_runtime.runtime import preflight
 from edge_runtime.runtime.processes import ProcessSpec
 from edge_runtime.runtime.shm import SHM_DIR
 from edge_runtime.runtime.supervisor import Supervisor
@@ -36,7 +40,11 @@ def test_bad_config_stops_start_up_naming_file_and_field(tmp_path: Path, capsys:
     assert not list(SHM_DIR.glob("usv-usv_*"))  # nothing was started
 
 
-def test_missing_bundled_model_says_how_to_get_one(capsys: pytest.CaptureFixture[str]) -> None:
+def test_missing_bundled_model_says_how_to_get_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    absent = tmp_path / "asy-vrnet-nano-synthetic.onnx"  # an install that lost the package data
+    monkeypatch.setattr(config_module, "BUNDLED_MODEL", absent)
+    monkeypatch.setattr(preflight, "BUNDLED_MODEL", absent)
     code, err = run_cli(capsys, "--duration", "1")
     assert code == 2
     assert "asy-vrnet-nano-synthetic.onnx is not installed" in err and "usv-train export" in err
@@ -123,3 +131,33 @@ def test_usv_edge_run_is_the_console_script() -> None:
     result = subprocess.run([sys.executable, "-m", "edge_runtime.cli", "run", "--duration", "0"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--duration must be positive" in result.stderr
+
+
+def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Path) -> None:
+    """What `make run` runs, with only the zenoh port moved off 7447: the live synthetic world through
+    the bundled model, detections on zenoh, a status line every second, a clean stop."""
+    port = free_port()
+    config = tmp_path / "port.toml"
+    config.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n')
+    process = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--config", str(config),
+                                "--duration", "45"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = 0
+    try:
+        with subscriber_session(port) as session:
+            samples = session.declare_subscriber("usv/usv/perception/detections")
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and process.poll() is None and seen < 5:
+                sample = samples.try_recv()
+                if sample is None:
+                    time.sleep(0.05)
+                    continue
+                seen += bool(decode_detections(sample.payload.to_bytes()).detections)
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, err[-2000:]
+    assert seen >= 5, f"only {seen} detections messages held a detection; stderr:\n{err[-2000:]}"
+    # ok, or degraded with the reason on a slow machine (the autopilot feed ages past 300 ms)
+    assert re.search(r"^ +\d+ s \| (ok|degraded \([^)]*\)) \| camera \d", out, re.MULTILINE), out[-2000:]

@@ -9,8 +9,7 @@ import threading
 import time
 from pathlib import Path
 
-from test_outputs_zenoh import RunningPublisher, running_publisher
-from test_perception_process import free_port, model_path, wait_until  # noqa: F401
+from helpers import RunningPublisher, free_port, running_publisher, wait_until
 
 from edge_runtime.runtime.health import read_health
 

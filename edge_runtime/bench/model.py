@@ -27,8 +27,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from edge_runtime.cli_support import parse_wh
+from edge_runtime.config import BUNDLED_MODEL
 
-BUNDLED_MODEL = Path(__file__).resolve().parent.parent / "models" / "asy-vrnet-nano-synthetic.onnx"
 BACKEND_GROUP = "usv_edge.bench_backends"
 SYNTHETIC_FRAMES = 4  # distinct frames cycled through (radar returns differ per frame)
 STAGES = ("preprocess", "inference", "postprocess")

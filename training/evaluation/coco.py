@@ -23,7 +23,7 @@ from edge_runtime.waterscenes.schema import Boxes
 
 # Indices into COCOeval's precision/recall arrays: areaRng (all, small, medium, large),
 # maxDets (1, 10, 100) and iouThrs (0.50, 0.55, ..., 0.95).
-AREA_ALL, AREA_SMALL = 0, 1
+AREA_ALL, AREA_SMALL, AREA_MEDIUM, AREA_LARGE = 0, 1, 2, 3
 MAX_DETS_100 = 2
 IOU_50, IOU_75 = 0, 5
 SMALL_AREA = 32.0**2  # COCO's "small" upper bound, in squared pixels
@@ -39,6 +39,8 @@ class CocoMetrics:
     ar50_95: float  # COCO AR@100 averaged over IoU 0.50:0.95
     map50_95_small: float
     map50_small: float
+    map50_medium: float  # 32^2 <= area < 96^2
+    map50_large: float  # area >= 96^2
     ap50_95_per_class: np.ndarray  # (K,), NaN for a class without labelled objects
     ap50_per_class: np.ndarray  # (K,)
     precision_iou50: np.ndarray  # (101, K) precision at COCO's recall thresholds, IoU 0.5, -1 = no objects
@@ -136,6 +138,8 @@ class CocoEvaluation:
             ar50_95=mean_valid(recall[:, :, AREA_ALL, MAX_DETS_100]),
             map50_95_small=mean_valid(precision[:, :, :, AREA_SMALL, MAX_DETS_100]),
             map50_small=mean_valid(precision[IOU_50, :, :, AREA_SMALL, MAX_DETS_100]),
+            map50_medium=mean_valid(precision[IOU_50, :, :, AREA_MEDIUM, MAX_DETS_100]),
+            map50_large=mean_valid(precision[IOU_50, :, :, AREA_LARGE, MAX_DETS_100]),
             ap50_95_per_class=np.array([mean_valid(all_100[:, :, k]) for k in range(self.num_classes)]),
             ap50_per_class=np.array([mean_valid(all_100[IOU_50, :, k]) for k in range(self.num_classes)]),
             precision_iou50=all_100[IOU_50].copy(),
@@ -148,6 +152,6 @@ class CocoEvaluation:
         per_class = np.full(self.num_classes, nan)
         recall_thresholds = np.asarray(Params(iouType="bbox").recThrs, np.float64)
         return CocoMetrics(
-            nan, nan, nan, nan, nan, nan, per_class, per_class.copy(),
+            nan, nan, nan, nan, nan, nan, nan, nan, per_class, per_class.copy(),
             np.full((len(recall_thresholds), self.num_classes), -1.0), recall_thresholds,
         )

@@ -117,6 +117,8 @@ class EvalReport:
                 "ar50_95": coco.ar50_95,
                 "map50_95_small": coco.map50_95_small,
                 "map50_small": coco.map50_small,
+                "map50_medium": coco.map50_medium,
+                "map50_large": coco.map50_large,
                 "per_class": {
                     name: {
                         "objects": int(self.objects_per_class[k]),
