@@ -60,6 +60,9 @@ def test_install_lays_out_the_vessel(installed: tuple[Path, Path]) -> None:
                              capture_output=True, text=True, check=True, cwd=prefix)  # not this checkout
     assert Path(located.stdout.strip()).is_relative_to(venv), "usv-edge is installed into its own venv"
     assert (venv / "bin/usv-edge").is_file()
+    shipped = Path(located.stdout.strip()).parent / "models"
+    for name in ("asy-vrnet-nano-synthetic.onnx", "asy-vrnet-nano-synthetic.int8.onnx"):  # the demo models
+        assert (shipped / name).read_bytes() == (REPO / "edge_runtime/models" / name).read_bytes(), name
     config = prefix / "etc/usv-edge/usv-edge.toml"
     assert config.read_text() == (REPO / "deploy/config/usv-edge.example.toml").read_text().replace(
         "/etc/usv-edge", str(prefix / "etc/usv-edge")).replace("/var/lib/usv-edge", str(prefix / "var/lib/usv-edge"))
