@@ -73,7 +73,7 @@ class ModelMetadata:
         """``metadata_props`` entries: ``usv_edge.<field>`` -> JSON."""
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         values["revp"] = self.revp.to_dict()
-        return {KEY_PREFIX + name: json.dumps(_plain(value), sort_keys=True, allow_nan=False)
+        return {KEY_PREFIX + name: json.dumps(json_form(value), sort_keys=True, allow_nan=False)
                 for name, value in values.items()}
 
     @classmethod
@@ -145,12 +145,13 @@ class FieldError(MetadataError):
         self.field, self.detail = field, detail
 
 
-def _plain(value: Any) -> Any:
-    """Tuples to lists, recursively: the JSON form."""
+def json_form(value: Any) -> Any:
+    """Mappings with string keys and tuples as lists, recursively: the form JSON and TOML tables take
+    (model metadata here, experiment configs in training)."""
     if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): json_form(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [json_form(v) for v in value]
     return value
 
 

@@ -33,6 +33,7 @@ from edge_runtime.runtime.supervisor import Supervisor
 from edge_runtime.waterscenes.schema import SEMANTIC_CLASSES, Sample
 from edge_runtime.waterscenes.writer import WaterScenesWriter
 
+
 def write_root(root: Path, frames: Iterable[tuple[Sample, str]],
                semantic_classes: Sequence[str] = SEMANTIC_CLASSES) -> Path:
     """A WaterScenes root written by the real writer: each (sample, split) in order, the semantic

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from edge_runtime.model_metadata import json_form
 from edge_runtime.preprocess.revp import RevpConfig
 from training.model.config import MODEL_NAMES
 
@@ -119,7 +120,7 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested data (lists for tuples): TOML-, JSON- and torch.save-safe."""
-        return {name: _plain(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}
+        return {name: json_form(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}
 
     @classmethod
     def from_dict(cls, tables: dict[str, Any], source: str = "config") -> "ExperimentConfig":
@@ -143,16 +144,8 @@ class ExperimentConfig:
     def replace(self, section: str, **values: Any) -> "ExperimentConfig":
         """A copy with some keys of one section changed (and checked)."""
         tables = self.to_dict()
-        tables[section].update(_plain(values))
+        tables[section].update(json_form(values))
         return ExperimentConfig.from_dict(tables, source="override")
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
 
 
 def _section(section_type: type, table: dict[str, Any], where: str) -> Any:
