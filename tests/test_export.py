@@ -23,7 +23,7 @@ from training.data.normalize import normalize_images
 from training.decode import decode_outputs
 from training.engine.checkpoint import load_for_inference, save_checkpoint
 from training.engine.config import ExperimentConfig
-from training.export.export import build_metadata, untrained_network
+from training.export.export import ExportError, build_metadata, export_untrained, untrained_network
 
 MODEL, SIZE, SEED = "asy-vrnet-nano", (64, 64), 0
 
@@ -54,6 +54,20 @@ def test_onnxruntime_matches_pytorch_on_synthetic_frames(exported: Path) -> None
         assert float(np.abs(got.cls - cls).max()) <= 1e-4
         assert got.seg_map.dtype == np.uint8 and got.seg_map.shape == (SIZE[1], SIZE[0])
         assert np.mean(got.seg_map == seg) >= 0.999
+
+
+def test_deformable_conv_is_one_deformconv_node_by_default_or_gridsample_on_request(
+    exported: Path, tmp_path: Path
+) -> None:
+    """Both graphs of the radar attention's deformable conv pass the export's own verification
+    against PyTorch (export_verified raises otherwise); GridSample is for older onnxruntimes."""
+    assert {n.op_type for n in onnx.load(str(exported)).graph.node} >= {"DeformConv"}
+    portable = export_untrained(MODEL, tmp_path / "portable.onnx", input_size=SIZE, seed=SEED, verify_frames=1,
+                                deform_op="GridSample")
+    operators = {n.op_type for n in onnx.load(str(portable.path)).graph.node}
+    assert "GridSample" in operators and "DeformConv" not in operators
+    with pytest.raises(ExportError, match="choose one of DeformConv, GridSample"):
+        export_untrained(MODEL, tmp_path / "bad.onnx", input_size=SIZE, deform_op="deformconv")
 
 
 def test_graph_takes_raw_bgr_pixels(exported: Path) -> None:

@@ -36,7 +36,7 @@ def test_onnx_round_trip_matches_pytorch(tmp_path: Path) -> None:
     )
     graph = onnx.load(str(path)).graph
     operators = {node.op_type for node in graph.node}
-    assert "GridSample" in operators and "DeformConv" not in operators  # runs on any onnxruntime
+    assert "DeformConv" in operators and "GridSample" not in operators  # the radar attention's one fast op
     assert not list(tmp_path.glob("*.data")), "weights must be inside the .onnx file"
 
     options = ort.SessionOptions()

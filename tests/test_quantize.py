@@ -13,7 +13,7 @@ from onnx import helper, numpy_helper
 
 from edge_runtime.model_metadata import ModelMetadata
 from training import cli as train_cli
-from training.export.quantize import QuantizeError, calibration_indices, chunk_size, tail_nodes
+from training.export.quantize import QuantizeError, calibration_indices, chunk_size, fine_convs, tail_nodes
 
 MODEL = "asy-vrnet-nano"
 SEG_BIAS = "network.segmentation_head.classify.bias"
@@ -58,6 +58,9 @@ def test_quantize_writes_an_accepted_qdq_int8_model(exported: Path, dataset: Pat
     quant = metadata.quantization
     assert quant["target"] == "x86" and quant["activation_type"] == "QUInt8" and quant["reduce_range"] is True
     assert quant["calibration"] == {"data": dataset.name, "split": "train", "frames": 12, "seed": 0}
+    fp32 = set(quant["fp32_nodes"])
+    offsets = [n.name for n in onnx.load(str(exported)).graph.node if n.op_type == "Conv" and n.name in fp32]
+    assert quant["fp32_stride"] == 4 and offsets, "the full- and quarter-resolution convolutions stay FP32"
     assert quant["gate"]["passed"] is True and quant["gate"]["split"] == "val" and quant["gate"]["frames"] == 12
     assert metadata.metrics == quant["gate"]["candidate"]
     assert metadata.input_size == (64, 64) and metadata.model_name == MODEL
@@ -111,6 +114,31 @@ def test_tail_nodes_are_what_follows_the_last_convolutions() -> None:
                               [value("y", onnx.TensorProto.FLOAT, None), value("z", onnx.TensorProto.FLOAT, None)],
                               [weight])
     assert sorted(tail_nodes(helper.make_model(graph))) == ["conv2", "side", "sigmoid"]
+
+
+def test_fine_convs_are_those_at_the_given_stride_or_finer() -> None:
+    """x 16x16 -> full (stride 1) -> quarter (stride 4) -> coarse (stride 8): which stay FP32; a 1-D
+    convolution (ECA's) has no image resolution and is left to the quantiser."""
+    value = helper.make_tensor_value_info
+    weights = [numpy_helper.from_array(np.ones((1, 1, 1, 1), np.float32), "w")]
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["a"], name="full"),
+        helper.make_node("Conv", ["a", "w"], ["b"], name="quarter", strides=[4, 4]),
+        helper.make_node("Relu", ["b"], ["c"], name="relu"),
+        helper.make_node("Conv", ["c", "w"], ["y"], name="coarse", strides=[2, 2]),
+    ]
+    weights.append(numpy_helper.from_array(np.ones((1, 1, 3), np.float32), "w1d"))
+    nodes.append(helper.make_node("Conv", ["v", "w1d"], ["u"], name="eca", pads=[1, 1]))
+    graph = helper.make_graph(nodes, "g", [value("x", onnx.TensorProto.FLOAT, [1, 1, 16, 16]),
+                                           value("v", onnx.TensorProto.FLOAT, [1, 1, 16])],
+                              [value("y", onnx.TensorProto.FLOAT, None), value("u", onnx.TensorProto.FLOAT, None)],
+                              weights)
+    model = onnx.shape_inference.infer_shapes(helper.make_model(graph))
+    assert fine_convs(model, 16, 4) == ["full", "quarter"]
+    assert fine_convs(model, 16, 1) == ["full"] and fine_convs(model, 16, 8) == ["full", "quarter", "coarse"]
+    assert fine_convs(model, 16, 0) == []
+    with pytest.raises(QuantizeError, match="'full' has no inferred output shape"):
+        fine_convs(helper.make_model(graph), 16, 4)
 
 
 def test_calibration_frames_are_seeded_and_bounded() -> None:

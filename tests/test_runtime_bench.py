@@ -18,6 +18,8 @@ def test_summary_against_the_targets() -> None:
     config = config_from_toml("")
     arrivals = Arrivals()
     arrivals.latency_ms = [40.0 + i % 10 for i in range(100)]  # 40..49 ms
+    arrivals.hop_ms = [2.0 + i % 2 for i in range(100)]  # perception done to arrival
+    arrivals.inference_ms = [25.0] * 100
     arrivals.seqs = [s for s in range(103) if s not in (10, 50, 51)]  # three messages never arrived
     stages = {"preprocess": {"p50": 2.0}, "inference": {"p50": 25.0}, "grid": {"p50": 3.0}, "total": {"p50": 44.0}}
     start = {"perception": health("perception", {"dropped_camera": 5}), "publisher": health("publisher", {})}
@@ -30,6 +32,9 @@ def test_summary_against_the_targets() -> None:
     result = summarise(config, metadata, arrivals, 10.0, cpu, rss0, rss1, start, end, {"sensors": 1})
     assert result["frames_per_s"] == 10.0
     assert result["latency_ms"]["p50"] == pytest.approx(44.5) and result["latency_ms"]["p99"] == pytest.approx(49.0)
+    assert result["latency_ms"]["perceived_to_arrival_p50"] == pytest.approx(2.5)
+    assert result["latency_ms"]["capture_to_perceived_p50"] == pytest.approx(42.0)
+    assert result["latency_ms"]["inference_p50"] == 25.0
     assert result["drops"] == {"camera_frames_perception_missed": 7, "perception_frames_publisher_missed": 1,
                                "detections_messages_missed": 3}
     # publisher + bridge measured, perception's non-inference stages 5 ms x 10 frames/s = 5 %, the sim left out
@@ -39,9 +44,9 @@ def test_summary_against_the_targets() -> None:
     assert result["targets"] == {"p50_within_inference_plus_30ms": True, "p99_within_2x_p50": True,
                                  "outside_inference_within_20pct_core": True, "rss_growth_within_5pct": True}
     assert result["processes"]["sensors"]["restarts"] == 1
+    arrivals.inference_ms = [10.0] * 100  # the messages' own inference times count, not the health window's 25
     slow = summarise(config, metadata, arrivals, 10.0, {**cpu, "publisher": 30.0}, rss0,
-                     {**rss0, "perception": 400.0}, start,
-                     {**end, "perception": health("perception", {}, {**stages, "inference": {"p50": 10.0}})}, {})
+                     {**rss0, "perception": 400.0}, start, end, {})
     assert slow["targets"] == {"p50_within_inference_plus_30ms": False, "p99_within_2x_p50": True,
                                "outside_inference_within_20pct_core": False, "rss_growth_within_5pct": False}
 

@@ -13,7 +13,7 @@ from edge_runtime.drivers import DRIVERS, build_source
 from edge_runtime.drivers.base import wait_until_due
 from edge_runtime.drivers.camera import OpenCvCamera
 from edge_runtime.drivers.radar_csv import RadarCsvReplay
-from edge_runtime.drivers.sim import world_for
+from edge_runtime.drivers.sim import LATE_TOLERANCE_NS, world_for
 from edge_runtime.waterscenes.schema import RadarPoints
 
 SECTIONS = {
@@ -80,3 +80,22 @@ def test_sim_source_is_paced_by_the_world_clock() -> None:
     if source.counters["late_resyncs"] == 0:  # rendering kept up (an unloaded machine): exactly its clock
         assert np.allclose(gaps, 0.05, atol=0.001), gaps
     assert all(r.capture_mono_ns <= time.monotonic_ns() for r in readings)  # never stamped in the future
+
+
+def test_sim_source_that_falls_behind_stamps_frames_when_they_are_ready() -> None:
+    """A reader slower than the world's clock (as rendering on a busy machine is) gets every event at
+    once, stamped when it became available, not at its long-past due time."""
+    config = config_from_toml('[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\n')
+    source = build_source(config.camera)
+    source.open()
+    staleness_ms, captures = [], []
+    for _ in range(8):
+        readings = source.read(1.0)
+        returned_ns = time.monotonic_ns()
+        staleness_ms += [(returned_ns - r.capture_mono_ns) / 1e6 for r in readings]
+        captures += [r.capture_mono_ns for r in readings]
+        time.sleep(0.08)  # 30 to 55 ms behind the next event, less than a radar period
+    source.close()
+    assert len(staleness_ms) == 8 and source.counters["late_resyncs"] >= 6
+    assert max(staleness_ms) <= LATE_TOLERANCE_NS / 1e6 + 20, staleness_ms  # was up to a radar period (100 ms)
+    assert np.all(np.diff(captures) > 0)  # still in order

@@ -3,6 +3,9 @@
 The real processes run (supervisor, drivers, perception, publisher, bridge); a zenoh subscriber
 in this process receives the detections and compares each message's capture stamp with its
 arrival (CLOCK_MONOTONIC is system-wide, so the difference is capture-to-publication latency).
+Each message also carries its own stage times, so the latency splits into capture to perceived
+(the frame's wait in the camera ring plus perception's stages) and perceived to arrival (publisher
+and zenoh), and the inference p50 of the target is over exactly the messages measured.
 CPU and RSS per process come from /proc/<pid>/stat and /proc/<pid>/statm (no psutil on the
 vessel). Reported against the targets: p50 <= inference p50 + 30 ms, p99 <= 2 x p50, everything
 outside inference <= 20 % of one core, RSS growth <= 5 % over the run.
@@ -22,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import socket
 import sys
 import threading
@@ -77,6 +81,8 @@ class Arrivals:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.latency_ms: list[float] = []
+        self.hop_ms: list[float] = []  # perception done (its ``total`` stage) to arrival: publisher + zenoh
+        self.inference_ms: list[float] = []  # each measured message's own inference time
         self.seqs: list[int] = []
         self.bad = 0
         self.measuring = False
@@ -96,7 +102,10 @@ class Arrivals:
             return  # a radar-only message (camera lost) has no camera capture to measure from
         with self.lock:
             if self.measuring:
-                self.latency_ms.append((arrived - message.stamp.mono_ns) / 1e6)
+                latency_ms = (arrived - message.stamp.mono_ns) / 1e6
+                self.latency_ms.append(latency_ms)
+                self.hop_ms.append(latency_ms - message.latency_ms.get("total", math.nan))
+                self.inference_ms.append(message.latency_ms.get("inference", math.nan))
                 self.seqs.append(message.seq)
 
 
@@ -168,8 +177,7 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
     received = len(latency)
     missed_messages = int(np.sum(np.diff(seqs) - 1)) if received > 1 else 0
     perception = health_end.get("perception") or {}
-    inference = perception.get("latency_ms", {}).get("inference", {})
-    inference_p50 = inference.get("p50")
+    inference_p50 = _median(np.array(arrivals.inference_ms))  # over the same messages as the latency
     fps = received / elapsed if elapsed > 0 else 0.0
     p50 = float(np.percentile(latency, 50)) if received else None
     p99 = float(np.percentile(latency, 99)) if received else None
@@ -214,7 +222,10 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
         "messages": received,
         "frames_per_s": round(fps, 2),
         "latency_ms": {"p50": _round(p50), "p99": _round(p99), "max": _round(float(latency.max()) if received else None),
-                       "inference_p50": inference_p50, "stages_p50": {
+                       "inference_p50": _round(inference_p50),
+                       "capture_to_perceived_p50": _round(_median(latency - np.array(arrivals.hop_ms))),
+                       "perceived_to_arrival_p50": _round(_median(np.array(arrivals.hop_ms))),
+                       "stages_p50": {
                            stage: values["p50"] for stage, values in perception.get("latency_ms", {}).items()}},
         "drops": drops,
         "processes": processes,
@@ -226,6 +237,11 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
         "targets": targets,
         "bad_messages": arrivals.bad,
     }
+
+
+def _median(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.median(values)) if len(values) else None
 
 
 def _round(value: float | None) -> float | None:

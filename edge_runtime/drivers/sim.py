@@ -4,9 +4,12 @@ time by the world's own event timestamps.
 The world is built from the ``[camera]`` section (size, field of view, height, pitch), so the
 calibration it exposes (``calibration``) is the one perception must use, and the configured
 mounting agrees with it by construction. Scenes run ``scene_s`` seconds each, then the next scene
-starts. An event is rendered while the previous one waits for its due time; when rendering
-cannot keep up, the clock is re-anchored (counted as ``late_resyncs``) instead of falling
-further and further behind, and the frame is stamped when it really became available.
+starts. An event is rendered while the previous one waits for its due time. When rendering
+cannot keep up (a busy machine), the world's clock is re-anchored to the moment the event is
+ready (counted as ``late_resyncs``): the world runs slower, but no frame is ever stamped more
+than ``LATE_TOLERANCE_NS`` before it existed, so a sensor's capture-to-publication latency never
+includes the simulator's own lag (stamping those frames at their due time put up to one radar
+period of rendering backlog into the pipeline benchmark's latency).
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from edge_runtime.config import CameraConfig
 from edge_runtime.drivers.base import SensorReading, wait_until_due
 from edge_runtime.synth.world import SensorEvent, SynthConfig, SyntheticWorld
 from edge_runtime.waterscenes.schema import Calibration
+
+LATE_TOLERANCE_NS = 5_000_000  # later than this past its due time: re-anchor the clock, stamp it now
 
 
 def world_for(section: CameraConfig) -> SyntheticWorld:
@@ -40,7 +45,6 @@ class SimSource:
         self.calibration: Calibration = self.world.calib
         self.counters: dict[str, int] = {"late_resyncs": 0, "scenes": 0}
         self.name = f"scene {self.options.scene}"
-        self._late_ns = int(1e9 / min(self.options.camera_hz, self.options.radar_hz))
         self._scene = self.options.scene
         self._events: Iterator[SensorEvent] | None = None
         self._pending: SensorEvent | None = None
@@ -86,7 +90,7 @@ class SimSource:
         late_ns = wait_until_due(due_ns, timeout_s)
         if late_ns is None:
             return []
-        if late_ns > self._late_ns:  # more than a frame behind: re-anchor the clock, stamp it now
+        if late_ns > LATE_TOLERANCE_NS:
             self._anchor_ns += late_ns
             due_ns += late_ns
             self.counters["late_resyncs"] += 1

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from edge_runtime.cli_support import parse_hw
+from training.model.config import ONNX_DEFORM_OPS
 
 EXIT_FAILED_CHECK = 1  # the model was made but fails verification or the accuracy gate
 EXIT_USAGE = 2  # bad arguments, unreadable checkpoint, model or data
@@ -107,12 +108,21 @@ examples:
     parser.add_argument("--data-seed", type=int, default=None, metavar="S",
                         help="seed of the synthetic training data (usv-train synth --seed), recorded in the metadata")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="initialisation seed with --untrained (default 0)")
+    parser.add_argument("--deform-op", choices=ONNX_DEFORM_OPS, default=ONNX_DEFORM_OPS[0],
+                        help="how the radar attention's deformable conv is written: DeformConv, one fast op that "
+                             "needs onnxruntime >= 1.25 (default), or GridSample, plain ops for older onnxruntime "
+                             "builds and TensorRT")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     parser.set_defaults(handler=run_export)
 
 
 def register_quantize(subparsers: argparse._SubParsersAction) -> None:
-    from training.export.quantize import DEFAULT_CALIBRATION_FRAMES, MIN_CALIBRATION_FRAMES, TARGETS
+    from training.export.quantize import (
+        DEFAULT_CALIBRATION_FRAMES,
+        DEFAULT_FP32_STRIDE,
+        MIN_CALIBRATION_FRAMES,
+        TARGETS,
+    )
 
     targets = "\n".join(f"  {name:<9} {target.why}" for name, target in TARGETS.items())
     parser = subparsers.add_parser(
@@ -131,7 +141,10 @@ metadata; a rejected one is left at NAME.rejected.onnx and the command exits 1.
 Types by --target (weights signed, per channel):
 {targets}
 The graph's tail (last convolutions, box decoding, sigmoids, argmax) stays
-FP32; --keep-fp32 keeps more (a node name or an op type, repeatable).""",
+FP32, and so do the convolutions at stride --fp32-stride or finer (the
+full- and quarter-resolution ones: quantising them cost the demo model 1.2
+points of drivable mIoU); --keep-fp32 keeps more (a node name or an op type,
+repeatable).""",
         epilog="""\
 exit status: 0 quantised and accepted, 1 rejected by the gate, 2 unusable
 arguments, model or data.
@@ -154,6 +167,9 @@ examples:
                         help=f"refuse to calibrate on fewer frames (default {MIN_CALIBRATION_FRAMES}, the documented "
                              "minimum; lower it only for smoke tests)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed drawing the calibration frames (default 0)")
+    parser.add_argument("--fp32-stride", type=int, default=DEFAULT_FP32_STRIDE, metavar="S",
+                        help=f"keep FP32 every convolution whose output is at stride S or finer (default "
+                             f"{DEFAULT_FP32_STRIDE}; 0 quantises them all)")
     parser.add_argument("--keep-fp32", action="append", default=[], metavar="NODE_OR_OP",
                         help="leave this node (or every node of this op type) in FP32; repeatable")
     parser.add_argument("--val", type=Path, default=None, metavar="ROOT", help="root to gate on (default --calib)")
@@ -208,7 +224,8 @@ def run_export(args: argparse.Namespace) -> int:
     from edge_runtime.model_metadata import KEY_PREFIX
     from training.export.export import VerificationError, export_checkpoint, export_untrained
 
-    verify_options = {"data": args.data, "split": args.split, "verify_frames": args.verify_frames}
+    verify_options = {"data": args.data, "split": args.split, "verify_frames": args.verify_frames,
+                      "deform_op": args.deform_op}
     try:
         if args.weights is not None:
             result = export_checkpoint(args.weights, args.out, input_size=args.size, model_version=args.model_version,
@@ -249,6 +266,7 @@ def run_quantize(args: argparse.Namespace) -> int:
         result = quantize_model(
             args.model, args.calib, staging, target=args.target, method=args.method, split=args.calib_split,
             frames=args.calib_frames, min_frames=args.min_calib_frames, seed=args.seed, keep_fp32=args.keep_fp32,
+            fp32_stride=args.fp32_stride,
             progress=not args.no_progress,
         )
         print(f"quantised {args.model} for {args.target} ({args.method}, {result.calibration_frames} calibration "

@@ -34,6 +34,8 @@ from training.data.normalize import normalize_images
 from training.decode import decode_outputs
 from training.engine.checkpoint import CheckpointInfo
 from training.evaluation.evaluator import detection_class_names
+from training.model.config import ONNX_DEFORM_OPS
+from training.model.deform import ModulatedDeformConv2d
 
 SIZE_MULTIPLE = 32
 # What "matches PyTorch" means for an FP32 export: float32 rounding, nothing more.
@@ -224,9 +226,15 @@ def quiet_exporter() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def export_model(network: nn.Module, out: Path, metadata: ModelMetadata) -> Path:
-    """Write the deployable graph of ``network`` (eval mode, CPU) at ``metadata.input_size`` to ``out``."""
+def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_op: str = ONNX_DEFORM_OPS[0]) -> Path:
+    """Write the deployable graph of ``network`` (eval mode, CPU) at ``metadata.input_size`` to ``out``,
+    its deformable convolutions as ``deform_op`` (training.model.deform.ONNX_DEFORM_OPS)."""
     check_size(metadata.input_size)
+    if deform_op not in ONNX_DEFORM_OPS:
+        raise ExportError(f"deform op {deform_op!r}: choose one of {', '.join(ONNX_DEFORM_OPS)}")
+    for layer in network.modules():
+        if isinstance(layer, ModulatedDeformConv2d):
+            layer.onnx_op = deform_op
     width, height = metadata.input_size
     graph = DeployableGraph(network.eval().cpu()).eval()
     example = (torch.full((1, height, width, 3), 114, dtype=torch.uint8), torch.zeros(1, 4, height, width))
@@ -322,7 +330,7 @@ def unverified_path(out: Path) -> Path:
 
 def export_verified(
     network: nn.Module, metadata: ModelMetadata, out: Path, *, data: Path | None = None, split: str = "val",
-    verify_frames: int = 3,
+    verify_frames: int = 3, deform_op: str = ONNX_DEFORM_OPS[0],
 ) -> ExportResult:
     """Export and check the file against PyTorch on ``verify_frames`` frames of ``data`` (else synthetic).
 
@@ -330,7 +338,7 @@ def export_verified(
     ``NAME.unverified.onnx`` for inspection and ExportError says by how much it differs.
     """
     staging = unverified_path(out)
-    export_model(network, staging, metadata)
+    export_model(network, staging, metadata, deform_op)
     samples = verification_samples(data, verify_frames, metadata.radar_frames, split=split)
     verification = verify(network, OnnxModel(staging), samples)
     if not verification.passed:

@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # onnx, onnxruntime.quantization and torch load in quantize_m
 
 MIN_CALIBRATION_FRAMES = 100
 DEFAULT_CALIBRATION_FRAMES = 200
+DEFAULT_FP32_STRIDE = 4  # convolutions at stride 1-4 stay FP32 (fine_convs)
 COMPUTE_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")  # the tail: what follows the last of these
 # Quantised op types. Measured on untrained nano at 320x320 (AVX2, 2 threads, side by side in one
 # `usv-edge bench model` run, FP32 = 445 ms): Conv only 438 ms, + Gemm 462 ms, + constant-B MatMul
@@ -139,6 +140,31 @@ def tail_nodes(model: "onnx.ModelProto") -> list[str]:
     return [node.name for node, feeds in zip(model.graph.node, feeds_compute) if not feeds]
 
 
+def fine_convs(model: "onnx.ModelProto", input_height: int, max_stride: int) -> list[str]:
+    """Convolutions whose output is at ``max_stride`` or finer (output height x stride >= input height).
+
+    The full- and quarter-resolution convolutions (deformable-attention offsets, the first RIM and
+    point reducers) carry the pixel detail of the water edge: in INT8 they cost the bundled model
+    1.2 points of drivable mIoU. A rule by resolution, unlike node names, survives re-export.
+    Needs the shapes that ONNX shape inference (quant_pre_process) wrote into the graph."""
+    if max_stride <= 0:
+        return []
+    shapes = {info.name: info.type.tensor_type.shape for info in [*model.graph.value_info, *model.graph.output]}
+    names = []
+    for node in model.graph.node:
+        if node.op_type != "Conv":
+            continue
+        shape = shapes.get(node.output[0])
+        if shape is not None and len(shape.dim) != 4:
+            continue  # a 1-D convolution (ECA's, across channels) has no image resolution
+        if shape is None or not shape.dim[2].HasField("dim_value"):
+            raise QuantizeError(f"convolution {node.name!r} has no inferred output shape: cannot apply "
+                                f"--fp32-stride (pass --fp32-stride 0 and --keep-fp32 by name)")
+        if shape.dim[2].dim_value * max_stride >= input_height:
+            names.append(node.name)
+    return names
+
+
 def named_nodes(model: "onnx.ModelProto", keep_fp32: Iterable[str]) -> list[str]:
     """Node names for ``keep_fp32`` entries, each a node name or an op type (all nodes of it)."""
     names: list[str] = []
@@ -155,7 +181,7 @@ class QuantizeResult:
     path: Path
     metadata: ModelMetadata  # the INT8 file's, before the gate adds its result
     calibration_frames: int
-    fp32_nodes: int  # kept FP32: the tail and --keep-fp32
+    fp32_nodes: int  # kept FP32: the tail, --fp32-stride and --keep-fp32
     convs: int
     quantized_convs: int
 
@@ -172,6 +198,7 @@ def quantize_model(
     min_frames: int = MIN_CALIBRATION_FRAMES,
     seed: int = 0,
     keep_fp32: Iterable[str] = (),
+    fp32_stride: int = DEFAULT_FP32_STRIDE,
     progress: bool = True,
 ) -> QuantizeResult:
     """Write the QDQ INT8 copy of ``model`` to ``out`` with INT8 metadata (precision, quantisation)."""
@@ -197,7 +224,8 @@ def quantize_model(
         # symbolic shape inference crashes on the ReduceMax of the clustering blocks; ONNX's is enough
         quant_pre_process(str(model), str(prepared), skip_symbolic_shape=True)
         graph = onnx.load(str(prepared))
-        excluded = sorted(set(tail_nodes(graph)) | set(named_nodes(graph, keep_fp32)))
+        fine = fine_convs(graph, metadata.input_size[1], fp32_stride)
+        excluded = sorted(set(tail_nodes(graph)) | set(fine) | set(named_nodes(graph, keep_fp32)))
         reader = FrameReader(dataset, indices, progress)
         with quiet_quantizer():
             quantize_static(
@@ -211,7 +239,8 @@ def quantize_model(
         reader.bar.close()
     int8 = dataclasses.replace(
         metadata, precision="int8",
-        quantization=quantization_record(target, method, settings, calib, split, len(indices), seed, excluded),
+        quantization=quantization_record(target, method, settings, calib, split, len(indices), seed, fp32_stride,
+                                         excluded),
     )
     write_metadata(out, int8)
     convs, quantized_convs = count_quantized_convs(onnx.load(str(out)))
@@ -226,7 +255,7 @@ def count_quantized_convs(model: "onnx.ModelProto") -> tuple[int, int]:
 
 
 def quantization_record(target: str, method: str, settings: QuantTarget, calib: Path, split: str, frames: int,
-                        seed: int, excluded: list[str]) -> dict[str, Any]:
+                        seed: int, fp32_stride: int, excluded: list[str]) -> dict[str, Any]:
     """What the INT8 metadata says about how it was made (the gate adds its own result)."""
     return {
         "format": "QDQ",
@@ -238,5 +267,6 @@ def quantization_record(target: str, method: str, settings: QuantTarget, calib: 
         "reduce_range": settings.reduce_range,
         "op_types": list(QUANTIZED_OPS),
         "calibration": {"data": calib.name, "split": split, "frames": frames, "seed": seed},
+        "fp32_stride": fp32_stride,
         "fp32_nodes": excluded,
     }

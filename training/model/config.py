@@ -27,6 +27,10 @@ class NeckUnit(StrEnum):
     CONV = "conv"  # ablation "CoC-FPN -> Conv-FPN": two 3x3 convolutions with a residual
 
 
+# How an ONNX export writes a deformable convolution (deform.py); the first is the default.
+ONNX_DEFORM_OPS = ("DeformConv", "GridSample")
+
+
 class DetectionHeadKind(StrEnum):
     """YOLOX head variant."""
 

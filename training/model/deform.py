@@ -1,8 +1,11 @@
 """Modulated deformable convolution (DCNv2, Zhu et al. 2019) written with `F.grid_sample`.
 
-Why grid_sample: it exports to the plain ONNX GridSample op, which every onnxruntime CPU build
-runs, whereas the ONNX DeformConv op needs onnxruntime >= 1.25 (onnx-quantization-notes.md).
-Used for the spatial half of the radar-input attention, a 2 -> 1 channel conv, so its cost is small.
+In PyTorch the sampling is `F.grid_sample` (differentiable, any device). An ONNX export writes the
+layer as `onnx_op` says: "DeformConv", the standard op (opset 19; onnxruntime's CPU provider from
+1.25, the floor pyproject.toml sets), one kernel that at the 320x320 radar input ran in less than
+half the time of the GridSample graph; or "GridSample", the same maths in plain ops that every
+onnxruntime (and TensorRT) runs. Used for the spatial half of the radar-input attention, a 2 -> 1
+channel conv.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from training.model.config import ONNX_DEFORM_OPS
 
 
 def modulated_deform_conv2d(
@@ -27,7 +32,7 @@ def modulated_deform_conv2d(
     batch, channels, height, width = x.shape
     if height < 2 or width < 2:
         raise ValueError(f"deformable conv needs a map of at least 2x2, got {height}x{width}")
-    kernel = weight.shape[-1]
+    out_channels, kernel = weight.shape[0], weight.shape[-1]
     taps = kernel * kernel
     pad = dilation * (kernel - 1) // 2
     steps = torch.arange(kernel, device=x.device, dtype=x.dtype) * dilation - pad
@@ -41,21 +46,44 @@ def modulated_deform_conv2d(
     grid = torch.stack(
         [torch.add(base_x, offset[:, :, 1], alpha=scale_x), torch.add(base_y, offset[:, :, 0], alpha=scale_y)], dim=-1
     )  # (B, k^2, H, W, 2) normalised (x, y)
+    # Bilinear sampling is linear, so sum_c w[o, c, t] x_c(p) = (sum_c w[o, c, t] x_c)(p): each tap samples
+    # one map per output channel instead of every input channel (half the samples for 2 -> 1).
+    per_tap = torch.einsum("oct,bchw->bothw", weight.reshape(out_channels, channels, taps), x)
+    maps = batch * out_channels * taps
     sampled = F.grid_sample(
-        x, grid.view(batch, taps * height, width, 2), mode="bilinear", padding_mode="zeros", align_corners=True
-    )  # (B, C, k^2 * H, W)
-    sampled = sampled.view(batch, channels, taps, height, width) * mask.unsqueeze(1)
-    columns = sampled.reshape(batch, channels * taps, height * width)
-    kernel_rows = weight.reshape(1, weight.shape[0], channels * taps).expand(batch, -1, -1)
-    out = torch.bmm(kernel_rows, columns) if bias is None else torch.baddbmm(bias.view(1, -1, 1), kernel_rows, columns)
-    return out.view(batch, weight.shape[0], height, width)
+        per_tap.reshape(maps, 1, height, width),
+        grid.unsqueeze(1).expand(-1, out_channels, -1, -1, -1, -1).reshape(maps, height, width, 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    ).view(batch, out_channels, taps, height, width)
+    out = (sampled * mask.unsqueeze(1)).sum(dim=2)
+    return out if bias is None else out + bias.view(1, -1, 1, 1)
+
+
+def onnx_deform_conv(x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, bias: Tensor, dilation: int) -> Tensor:
+    """`modulated_deform_conv2d` as one ONNX DeformConv node (only inside `torch.onnx.export`): its
+    offsets are (dy, dx) per tap in row-major tap order and its mask one value per tap, as here."""
+    kernel = weight.shape[-1]
+    pad = dilation * (kernel - 1) // 2
+    return torch.onnx.ops.symbolic(
+        "DeformConv",
+        (x, weight, offset, bias, mask),
+        {"kernel_shape": [kernel, kernel], "pads": [pad] * 4, "dilations": [dilation] * 2, "strides": [1, 1]},
+        dtype=x.dtype,
+        shape=(x.shape[0], weight.shape[0], x.shape[2], x.shape[3]),
+        version=19,
+    )
 
 
 class ModulatedDeformConv2d(nn.Module):
     """DCNv2 layer: a regular conv predicts the offsets and masks from the input.
 
     Offsets and masks start at zero (mask 0.5), as in DCNv2, so training starts from a plain conv.
+    `onnx_op` (one of ONNX_DEFORM_OPS) chooses the graph an ONNX export writes.
     """
+
+    onnx_op: str = ONNX_DEFORM_OPS[0]
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, dilation: int = 1) -> None:
         super().__init__()
@@ -72,6 +100,8 @@ class ModulatedDeformConv2d(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         offset, mask = self.offset_mask(x).split([2 * self.taps, self.taps], dim=1)
+        if torch.onnx.is_in_onnx_export() and self.onnx_op == "DeformConv":  # exporter state, not tensor values
+            return onnx_deform_conv(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
         return modulated_deform_conv2d(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
 
 
