@@ -18,7 +18,7 @@ def test_summary_against_the_targets() -> None:
     config = config_from_toml("")
     arrivals = Arrivals()
     arrivals.latency_ms = [40.0 + i % 10 for i in range(100)]  # 40..49 ms
-    arrivals.hop_ms = [2.0 + i % 2 for i in range(100)]  # perception done to arrival
+    arrivals.perceived_ms = [arrivals.latency_ms[i] - (2.0 + i % 2) for i in range(100)]  # 2-3 ms before arrival
     arrivals.inference_ms = [25.0] * 100
     arrivals.seqs = [s for s in range(103) if s not in (10, 50, 51)]  # three messages never arrived
     stages = {"preprocess": {"p50": 2.0}, "inference": {"p50": 25.0}, "grid": {"p50": 3.0}, "total": {"p50": 44.0}}

@@ -81,7 +81,7 @@ class Arrivals:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.latency_ms: list[float] = []
-        self.hop_ms: list[float] = []  # perception done (its ``total`` stage) to arrival: publisher + zenoh
+        self.perceived_ms: list[float] = []  # capture to perception done: each message's own ``total`` stage
         self.inference_ms: list[float] = []  # each measured message's own inference time
         self.seqs: list[int] = []
         self.bad = 0
@@ -104,7 +104,7 @@ class Arrivals:
             if self.measuring:
                 latency_ms = (arrived - message.stamp.mono_ns) / 1e6
                 self.latency_ms.append(latency_ms)
-                self.hop_ms.append(latency_ms - message.latency_ms.get("total", math.nan))
+                self.perceived_ms.append(message.latency_ms.get("total", math.nan))
                 self.inference_ms.append(message.latency_ms.get("inference", math.nan))
                 self.seqs.append(message.seq)
 
@@ -223,8 +223,8 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
         "frames_per_s": round(fps, 2),
         "latency_ms": {"p50": _round(p50), "p99": _round(p99), "max": _round(float(latency.max()) if received else None),
                        "inference_p50": _round(inference_p50),
-                       "capture_to_perceived_p50": _round(_median(latency - np.array(arrivals.hop_ms))),
-                       "perceived_to_arrival_p50": _round(_median(np.array(arrivals.hop_ms))),
+                       "capture_to_perceived_p50": _round(_median(np.array(arrivals.perceived_ms))),
+                       "perceived_to_arrival_p50": _round(_median(latency - np.array(arrivals.perceived_ms))),
                        "stages_p50": {
                            stage: values["p50"] for stage, values in perception.get("latency_ms", {}).items()}},
         "drops": drops,

@@ -100,9 +100,9 @@ class ModulatedDeformConv2d(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         offset, mask = self.offset_mask(x).split([2 * self.taps, self.taps], dim=1)
-        if torch.onnx.is_in_onnx_export() and self.onnx_op == "DeformConv":  # exporter state, not tensor values
-            return onnx_deform_conv(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
-        return modulated_deform_conv2d(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
+        exporting_node = torch.onnx.is_in_onnx_export() and self.onnx_op == "DeformConv"  # not a tensor value
+        deform_conv = onnx_deform_conv if exporting_node else modulated_deform_conv2d
+        return deform_conv(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
 
 
 class DeformableSpatialAttention(nn.Module):
