@@ -84,6 +84,7 @@ class ZenohConfig:
     listen: Annotated[tuple[str, ...], ENDPOINTS]
     connect: Annotated[tuple[str, ...], ENDPOINTS]
     multicast_scouting: bool
+    shared_memory: bool  # zenoh's shared-memory transport to subscribers on this machine
     prefix: str  # "" = usv/<vessel>/perception (filled in at load)
 
 

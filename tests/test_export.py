@@ -23,7 +23,8 @@ from training.data.normalize import normalize_images
 from training.decode import decode_outputs
 from training.engine.checkpoint import load_for_inference, save_checkpoint
 from training.engine.config import ExperimentConfig
-from training.export.export import ExportError, build_metadata, export_untrained, untrained_network
+from training.export.export import ExportError, build_metadata, export_untrained, export_verified, untrained_network
+from training.model.deform import ModulatedDeformConv2d
 
 MODEL, SIZE, SEED = "asy-vrnet-nano", (64, 64), 0
 
@@ -62,10 +63,13 @@ def test_deformable_conv_is_one_deformconv_node_by_default_or_gridsample_on_requ
     """Both graphs of the radar attention's deformable conv pass the export's own verification
     against PyTorch (export_verified raises otherwise); GridSample is for older onnxruntimes."""
     assert {n.op_type for n in onnx.load(str(exported)).graph.node} >= {"DeformConv"}
-    portable = export_untrained(MODEL, tmp_path / "portable.onnx", input_size=SIZE, seed=SEED, verify_frames=1,
-                                deform_op="GridSample")
+    network, info = untrained_network(MODEL, SIZE, SEED)
+    metadata = build_metadata(info, {"checkpoint": None, "untrained": True}, model_version="untrained")
+    portable = export_verified(network, metadata, tmp_path / "portable.onnx", verify_frames=1, deform_op="GridSample")
     operators = {n.op_type for n in onnx.load(str(portable.path)).graph.node}
     assert "GridSample" in operators and "DeformConv" not in operators
+    # the caller's network keeps its own choice: the next export of it writes DeformConv again
+    assert {layer.onnx_op for layer in network.modules() if isinstance(layer, ModulatedDeformConv2d)} == {"DeformConv"}
     with pytest.raises(ExportError, match="choose one of DeformConv, GridSample"):
         export_untrained(MODEL, tmp_path / "bad.onnx", input_size=SIZE, deform_op="deformconv")
 

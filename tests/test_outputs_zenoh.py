@@ -9,6 +9,8 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -18,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
-from helpers import running_publisher, specs, subscriber_session, wait_until
+from helpers import free_port, running_publisher, specs, subscriber_session, wait_until
 
 from edge_runtime import topics
 from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
@@ -160,3 +162,48 @@ def test_status_folds_component_health_into_one_verdict() -> None:
     records["mavlink"] = {**ok, "state": "failed", "reason": "serial port gone"}  # not critical
     assert build_status(3, "v", records, table, None, None).health == "degraded"
     assert json.loads(json.dumps(read_health("nobody", ["x"]))) == {"x": None}
+
+
+SHM_PROBE = """
+import sys, time
+import zenoh
+from edge_runtime.config import ZenohConfig
+from edge_runtime.outputs.zenoh_session import open_session, zenoh_config
+
+shared_memory, port = sys.argv[1] == "on", int(sys.argv[2])
+section = ZenohConfig("peer", (f"tcp/127.0.0.1:{port}",), (), False, shared_memory, "")
+received = []
+with open_session(section) as publisher_side:
+    subscriber_side = zenoh.open(zenoh_config("peer", (), (f"tcp/127.0.0.1:{port}",), False, shared_memory))
+    subscriber = subscriber_side.declare_subscriber("probe/grid", lambda sample: received.append(1))
+    publisher = publisher_side.declare_publisher("probe/grid")
+    deadline = time.monotonic() + 20
+    while len(received) < 20 and time.monotonic() < deadline:
+        publisher.put(bytes(64 * 1024))  # a drivable grid's size class, far over zenoh's 3 KiB threshold
+        time.sleep(0.02)
+    mapped = {}
+    for line in open("/proc/self/maps"):
+        if line.rstrip().endswith(".zenoh"):
+            start, end = (int(v, 16) for v in line.split()[0].split("-"))
+            mapped[line.split()[-1]] = mapped.get(line.split()[-1], 0) + end - start
+    subscriber.undeclare()
+    publisher.undeclare()
+    subscriber_side.close()
+print(len(received), max(mapped.values(), default=0))
+"""
+
+
+@pytest.mark.parametrize("shared_memory", [False, True])
+def test_zenoh_shared_memory_pool_only_when_configured(shared_memory: bool) -> None:
+    """Off (the default), large messages to a subscriber on this machine go without zenoh's 16 MiB
+    shared-memory pool (the RSS step the pipeline benchmark saw); on, the pool is mapped. Each case
+    in its own process: the pool outlives a session."""
+    result = subprocess.run([sys.executable, "-c", SHM_PROBE, "on" if shared_memory else "off", str(free_port())],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    received, largest_segment = (int(v) for v in result.stdout.split())
+    assert received >= 20
+    if shared_memory:
+        assert largest_segment >= 16 * 1024 * 1024
+    else:
+        assert largest_segment < 4 * 1024 * 1024

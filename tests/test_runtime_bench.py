@@ -20,8 +20,9 @@ def test_summary_against_the_targets() -> None:
     arrivals.latency_ms = [40.0 + i % 10 for i in range(100)]  # 40..49 ms
     arrivals.perceived_ms = [arrivals.latency_ms[i] - (2.0 + i % 2) for i in range(100)]  # 2-3 ms before arrival
     arrivals.inference_ms = [25.0] * 100
+    arrivals.other_stages_ms = [4.0 + 2.0 * (i % 2) for i in range(100)]  # each message's own: 5 ms mean
     arrivals.seqs = [s for s in range(103) if s not in (10, 50, 51)]  # three messages never arrived
-    stages = {"preprocess": {"p50": 2.0}, "inference": {"p50": 25.0}, "grid": {"p50": 3.0}, "total": {"p50": 44.0}}
+    stages = {"preprocess": {"p50": 9.0}, "inference": {"p50": 25.0}, "grid": {"p50": 9.0}, "total": {"p50": 44.0}}
     start = {"perception": health("perception", {"dropped_camera": 5}), "publisher": health("publisher", {})}
     end = {"perception": health("perception", {"dropped_camera": 12}, stages),
            "publisher": health("publisher", {"dropped_perception": 1})}
@@ -37,7 +38,8 @@ def test_summary_against_the_targets() -> None:
     assert result["latency_ms"]["inference_p50"] == 25.0
     assert result["drops"] == {"camera_frames_perception_missed": 7, "perception_frames_publisher_missed": 1,
                                "detections_messages_missed": 3}
-    # publisher + bridge measured, perception's non-inference stages 5 ms x 10 frames/s = 5 %, the sim left out
+    # publisher + bridge measured, perception's non-inference stages 5 ms x 10 frames/s = 5 % (the
+    # messages' own stage times, not the health window's 18 ms), the sim left out
     assert result["cpu_percent"]["outside_inference_estimate"] == pytest.approx(4.0 + 1.0 + 5.0)
     assert result["cpu_percent"]["sensor_stand_ins"] == {"sensors": 90.0}
     assert result["rss_growth_percent"] == pytest.approx(100 * 10 / 550, abs=0.01)

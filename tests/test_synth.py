@@ -304,6 +304,19 @@ def test_sequence_other_rates_and_determinism() -> None:
     assert sum(k == "camera" for k, _, _ in first) == 10 and sum(k == "radar" for k, _, _ in first) == 5
 
 
+def test_sequence_without_labels_is_the_same_stream() -> None:
+    """The live sim driver's stream (labels=False): the same events, images and radar, no samples."""
+    labelled = list(world(seed=7).sequence(0.4))
+    live = list(world(seed=7).sequence(0.4, labels=False))
+    assert [(e.kind, e.timestamp, e.sequence) for e in live] == [(e.kind, e.timestamp, e.sequence) for e in labelled]
+    assert all(e.sample is None for e in live)
+    for a, b in zip(labelled, live):
+        if a.kind == "camera":
+            assert np.array_equal(a.image, b.image)
+        else:
+            assert np.array_equal(a.radar.data, b.radar.data)
+
+
 def test_bad_configuration_is_explained() -> None:
     with pytest.raises(ValueError, match="radar_hz"):
         SynthConfig(radar_hz=0)

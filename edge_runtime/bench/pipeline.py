@@ -83,6 +83,7 @@ class Arrivals:
         self.latency_ms: list[float] = []
         self.perceived_ms: list[float] = []  # capture to perception done: each message's own ``total`` stage
         self.inference_ms: list[float] = []  # each measured message's own inference time
+        self.other_stages_ms: list[float] = []  # its perception stages besides inference, summed
         self.seqs: list[int] = []
         self.bad = 0
         self.measuring = False
@@ -106,6 +107,8 @@ class Arrivals:
                 self.latency_ms.append(latency_ms)
                 self.perceived_ms.append(message.latency_ms.get("total", math.nan))
                 self.inference_ms.append(message.latency_ms.get("inference", math.nan))
+                self.other_stages_ms.append(sum(ms for stage, ms in message.latency_ms.items()
+                                                if stage not in ("inference", "total")))
                 self.seqs.append(message.seq)
 
 
@@ -193,9 +196,9 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
     stand_ins = SENSOR_STAND_INS if config.camera.driver in COMBINED_DRIVERS else ()
     others = [n for n in cpu if n not in stand_ins and n != "perception"]
     others_cpu = sum(cpu[n] or 0.0 for n in others)
-    stages = perception.get("latency_ms", {})
-    stage_ms = sum(v["p50"] for stage, v in stages.items() if stage not in ("inference", "total"))
-    perception_rest_cpu = fps * stage_ms / 1000 * 100
+    # one thread runs the stages besides inference: their CPU is their mean time times the rate
+    other_stages_ms = np.array(arrivals.other_stages_ms)
+    perception_rest_cpu = fps * float(other_stages_ms.mean()) / 1000 * 100 if received else 0.0
     outside = others_cpu + perception_rest_cpu
     rss0 = sum(v for v in rss_start.values() if v)
     rss1 = sum(v for v in rss_end.values() if v)

@@ -61,7 +61,7 @@ class SimSource:
         self._start_scene()
 
     def _start_scene(self) -> None:
-        self._events = self.world.sequence(self.options.scene_s, scene=self._scene)
+        self._events = self.world.sequence(self.options.scene_s, scene=self._scene, labels=False)
         self._pending = None
         self._first_timestamp = None
         self.name = f"scene {self._scene}"

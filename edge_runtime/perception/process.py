@@ -12,6 +12,7 @@ Degraded modes, each named in the message's ``degraded`` list and in this proces
 - ``camera_lost``: no camera frame for ``CAMERA_LOST_S``; every new radar frame still gives a
   message whose grid has the radar's returns above the water marked, the rest unknown.
 A frame that cannot be processed (bad record, model error) is counted, logged and skipped.
+Perception takes the newest camera frame, or the next one when that is due soon (freshness.py).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from edge_runtime.inference import OnnxModel
 from edge_runtime.messages import GRID_HEADER, DetectionsMsg, GridMsg, TimeStamp, encode_perception
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.perception.fusion import FusionConfig, RadarScene, fuse
+from edge_runtime.perception.freshness import CameraCadence
 from edge_runtime.perception.geometry import CameraGeometry
 from edge_runtime.perception.grid import GridLookup, GridSpec, mark_detections, mark_radar, unknown_cells
 from edge_runtime.perception.sync import radar_window
@@ -237,6 +239,7 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
 def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instance: str) -> None:
     camera, radar = _Reader(instance, "camera"), _Reader(instance, "radar")
     camera_drops = DropCounter()
+    cadence = CameraCadence()
     seq = output.last_seq + 1
     last_camera_seq, last_radar_seq = -1, -1
     last_camera_ns = time.monotonic_ns()
@@ -250,6 +253,8 @@ def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instan
         result = None
         try:
             if record is not None:
+                record = cadence.freshest(camera_ring, record)
+                cadence.observe(record.stamp)
                 last_camera_seq, last_camera_ns = record.stamp.seq, time.monotonic_ns()
                 health.count("dropped_camera", camera_drops.observe(record.stamp.seq))
                 frames = _decoded([record], decode_camera, health, "camera")

@@ -31,7 +31,7 @@ HEADER_BYTES = 64
 HEAD_OFFSET = 24
 SLOT_HEADER = struct.Struct("<QqqqQ")  # seqlock counter, seq, mono_ns, wall_ns, payload length
 SLOT_HEADER_BYTES = 64
-POLL_S = 0.001  # wait() polls: 1 ms bounds the added latency; ~1 % of a core per waiting reader
+POLL_S = 0.001  # wait() polls: 1 ms bounds the added latency; ~3 % of a core per waiting reader
 READ_ATTEMPTS = 1000  # a writer lapping a reader this often means the reader cannot keep up at all
 INSTANCE_PATTERN = re.compile(r"[A-Za-z0-9_.]+")  # no '-': "usv-<instance>-" must be an unambiguous prefix
 STREAM_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
@@ -193,13 +193,23 @@ class LatestRing:
         newest = self.latest()
         return -1 if newest is None else newest.stamp.seq
 
+    def _slot_seq(self, index: int) -> int | None:
+        """The slot's seq from its header alone, None while it is being written."""
+        counter, seq = struct.unpack_from("<Qq", self._mm, HEADER_BYTES + index * self._stride)
+        return None if counter % 2 else seq
+
     def latest(self, after_seq: int = -1) -> Record | None:
-        """The newest record if its seq is greater than ``after_seq``, copied out; else None."""
+        """The newest record if its seq is greater than ``after_seq``, copied out; else None (found
+        from the slot's header, without copying the payload: a waiting reader polls this)."""
         for _ in range(READ_ATTEMPTS):
             head = self._head()
             if head == 0:
                 return None
-            record = self._read_slot((head - 1) % self.slots)
+            newest = (head - 1) % self.slots
+            seq = self._slot_seq(newest)
+            if seq is not None and seq <= after_seq:
+                return None
+            record = self._read_slot(newest)
             if record is not None:
                 return record if record.stamp.seq > after_seq else None
         return None

@@ -24,7 +24,7 @@ from edge_runtime.synth.camera import CameraRig
 from edge_runtime.synth.conditions import Conditions, parse_condition_names, sample_conditions
 from edge_runtime.synth.effects import NoiseTile, apply_conditions, look_for, sun_pixel
 from edge_runtime.synth.radar import RadarSpec, accumulate, keep_in_boxes, measure
-from edge_runtime.synth.render import MAX_OBJECTS, render
+from edge_runtime.synth.render import MAX_OBJECTS, Rendered, render
 from edge_runtime.synth.scene import Scene, sample_scene
 from edge_runtime.waterscenes.schema import Calibration, RadarPoints, Sample
 
@@ -115,12 +115,18 @@ class SyntheticWorld:
         phase = 0.0 if key < _SEQUENCE else 0.37 / self.config.radar_hz
         return phase + j / self.config.radar_hz
 
-    def _sample(self, key: int, frame_id: str, scene: Scene, conditions: Conditions, t: float, t0: float,
-                render_key: tuple[int, ...], radar_j: int, history: dict[int, RadarPoints]) -> Sample:
+    def _image(self, scene: Scene, conditions: Conditions, t: float, render_key: tuple[int, ...]
+               ) -> tuple[Rendered, np.ndarray]:
+        """The rendered scene at ``t`` and the camera image of it (weather, light, lens, noise)."""
         look = look_for(conditions)
         rendered = render(scene, t, self.rig, self.calib, look)
         image = apply_conditions(rendered, conditions, look, scene.droplets, sun_pixel(scene.sun_direction, self.rig),
                                  t, self.noise, self._rng(*render_key))
+        return rendered, image
+
+    def _sample(self, key: int, frame_id: str, scene: Scene, conditions: Conditions, t: float, t0: float,
+                render_key: tuple[int, ...], radar_j: int, history: dict[int, RadarPoints]) -> Sample:
+        rendered, image = self._image(scene, conditions, t, render_key)
         for j in range(radar_j - max(ACCUMULATED_FRAMES) + 1, radar_j + 1):
             if j not in history:
                 history[j] = self._radar(key, scene, conditions, j, t0)
@@ -147,13 +153,16 @@ class SyntheticWorld:
         t0 = START_TIME + index * FRAME_SPACING_S
         return self._sample(index, f"{index + 1:05d}", scene, conditions, 0.0, t0, (index, _RENDER), 0, {})
 
-    def sequence(self, duration_s: float, scene: int = 0) -> Iterator[SensorEvent]:
+    def sequence(self, duration_s: float, scene: int = 0, labels: bool = True) -> Iterator[SensorEvent]:
         """Time-ordered camera and radar events over ``duration_s`` seconds of one scene
         (``scene`` picks which; the same scene number gives the same stream).
 
         A camera event's ``sample`` pairs the image with the newest radar frame before it (and its
         3- and 5-frame accumulation), as a recording would; unlike ``frame()`` the two are not
-        taken at the same instant, so moving objects' returns may sit a little off their boxes."""
+        taken at the same instant, so moving objects' returns may sit a little off their boxes.
+        ``labels=False`` leaves ``sample`` out (None), for a live sensor that only needs the image:
+        the same images without the masks, boxes and radar accumulations (about a tenth of the
+        time of a 640x360 camera frame)."""
         if not duration_s > 0:
             raise ValueError(f"duration_s must be positive, got {duration_s}")
         if not 0 <= scene < _SEQUENCE:
@@ -172,6 +181,9 @@ class SyntheticWorld:
                 yield SensorEvent("radar", t0 + t, k, None, history[k], None)
                 for old in [j for j in history if j < k - max(ACCUMULATED_FRAMES)]:
                     del history[old]
+            elif not labels:
+                yield SensorEvent("camera", t0 + t, k, self._image(world_scene, conditions, t, (key, _RENDER, k + 1))[1],
+                                  None, None)
             else:
                 latest = math.floor(round((t - self._radar_time(0, key)) * self.config.radar_hz, 9))
                 sample = self._sample(key, f"{t0 + t:.5f}", world_scene, conditions, t, t0, (key, _RENDER, k + 1),
