@@ -36,6 +36,8 @@ def test_summary_against_the_targets() -> None:
     assert result["latency_ms"]["perceived_to_arrival_p50"] == pytest.approx(2.5)
     assert result["latency_ms"]["capture_to_perceived_p50"] == pytest.approx(42.0)
     assert result["latency_ms"]["inference_p50"] == 25.0
+    assert result["latency_ms"]["inference_p99"] == 25.0
+    assert result["latency_ms"]["outside_inference_p99"] == pytest.approx(49.0 - 25.0)
     assert result["drops"] == {"camera_frames_perception_missed": 7, "perception_frames_publisher_missed": 1,
                                "detections_messages_missed": 3}
     # publisher + bridge measured, perception's non-inference stages 5 ms x 10 frames/s = 5 % (the

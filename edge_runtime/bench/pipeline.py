@@ -226,6 +226,9 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
         "frames_per_s": round(fps, 2),
         "latency_ms": {"p50": _round(p50), "p99": _round(p99), "max": _round(float(latency.max()) if received else None),
                        "inference_p50": _round(inference_p50),
+                       # what a tail is made of: the model's own time, or everything around it
+                       "inference_p99": _round(_percentile(np.array(arrivals.inference_ms), 99)),
+                       "outside_inference_p99": _round(_percentile(latency - np.array(arrivals.inference_ms), 99)),
                        "capture_to_perceived_p50": _round(_median(np.array(arrivals.perceived_ms))),
                        "perceived_to_arrival_p50": _round(_median(latency - np.array(arrivals.perceived_ms))),
                        "stages_p50": {
@@ -243,8 +246,12 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
 
 
 def _median(values: np.ndarray) -> float | None:
+    return _percentile(values, 50)
+
+
+def _percentile(values: np.ndarray, q: float) -> float | None:
     values = values[np.isfinite(values)]
-    return float(np.median(values)) if len(values) else None
+    return float(np.percentile(values, q)) if len(values) else None
 
 
 def _round(value: float | None) -> float | None:
@@ -273,7 +280,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         latency = result["latency_ms"]
         print(f"{result['frames_per_s']} frames/s, capture to zenoh p50 {latency['p50']} ms p99 {latency['p99']} ms "
-              f"(inference p50 {latency['inference_p50']} ms), drops {result['drops']}")
+              f"(inference p50 {latency['inference_p50']} ms p99 {latency['inference_p99']} ms, the rest p99 "
+              f"{latency['outside_inference_p99']} ms), drops {result['drops']}")
         for name, info in result["processes"].items():
             print(f"  {name:<11} cpu {info['cpu_percent']}%  rss {info['rss_mb_start']} -> {info['rss_mb_end']} MB")
         print(f"outside inference ~ {result['cpu_percent']['outside_inference_estimate']}% of a core; "
