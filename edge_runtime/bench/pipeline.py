@@ -180,10 +180,11 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
     received = len(latency)
     missed_messages = int(np.sum(np.diff(seqs) - 1)) if received > 1 else 0
     perception = health_end.get("perception") or {}
-    inference_p50 = _median(np.array(arrivals.inference_ms))  # over the same messages as the latency
+    inference = np.array(arrivals.inference_ms)
+    perceived = np.array(arrivals.perceived_ms)
+    inference_p50 = _median(inference)  # over the same messages as the latency
     fps = received / elapsed if elapsed > 0 else 0.0
-    p50 = float(np.percentile(latency, 50)) if received else None
-    p99 = float(np.percentile(latency, 99)) if received else None
+    p50, p99 = _percentile(latency, 50), _percentile(latency, 99)
     processes = {
         name: {
             "cpu_percent": None if cpu.get(name) is None else round(cpu[name], 1),
@@ -227,10 +228,10 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
         "latency_ms": {"p50": _round(p50), "p99": _round(p99), "max": _round(float(latency.max()) if received else None),
                        "inference_p50": _round(inference_p50),
                        # what a tail is made of: the model's own time, or everything around it
-                       "inference_p99": _round(_percentile(np.array(arrivals.inference_ms), 99)),
-                       "outside_inference_p99": _round(_percentile(latency - np.array(arrivals.inference_ms), 99)),
-                       "capture_to_perceived_p50": _round(_median(np.array(arrivals.perceived_ms))),
-                       "perceived_to_arrival_p50": _round(_median(latency - np.array(arrivals.perceived_ms))),
+                       "inference_p99": _round(_percentile(inference, 99)),
+                       "outside_inference_p99": _round(_percentile(latency - inference, 99)),
+                       "capture_to_perceived_p50": _round(_median(perceived)),
+                       "perceived_to_arrival_p50": _round(_median(latency - perceived)),
                        "stages_p50": {
                            stage: values["p50"] for stage, values in perception.get("latency_ms", {}).items()}},
         "drops": drops,

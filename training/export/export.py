@@ -35,7 +35,7 @@ from training.decode import decode_outputs
 from training.engine.checkpoint import CheckpointInfo
 from training.evaluation.evaluator import detection_class_names
 from training.model.config import ONNX_DEFORM_OPS
-from training.model.deform import ModulatedDeformConv2d
+from training.model.deform import onnx_op_of
 
 SIZE_MULTIPLE = 32
 # What "matches PyTorch" means for an FP32 export: float32 rounding, nothing more.
@@ -232,26 +232,15 @@ def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_
     check_size(metadata.input_size)
     if deform_op not in ONNX_DEFORM_OPS:
         raise ExportError(f"deform op {deform_op!r}: choose one of {', '.join(ONNX_DEFORM_OPS)}")
-    deform_layers = [layer for layer in network.modules() if isinstance(layer, ModulatedDeformConv2d)]
-    chosen_before = [layer.__dict__.get("onnx_op") for layer in deform_layers]
-    for layer in deform_layers:
-        layer.onnx_op = deform_op
     width, height = metadata.input_size
     graph = DeployableGraph(network.eval().cpu()).eval()
     example = (torch.full((1, height, width, 3), 114, dtype=torch.uint8), torch.zeros(1, 4, height, width))
     out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with quiet_exporter(), torch.no_grad():
-            program = torch.onnx.export(
-                graph, example, dynamo=True, external_data=False, verbose=False,
-                input_names=[IMAGE_INPUT, RADAR_INPUT], output_names=[*OUTPUTS, *LOGIT_OUTPUTS],
-            )
-    finally:  # the caller's network keeps the choice it had (the class default unless set)
-        for layer, chosen in zip(deform_layers, chosen_before):
-            if chosen is None:
-                layer.__dict__.pop("onnx_op", None)
-            else:
-                layer.onnx_op = chosen
+    with onnx_op_of(network, deform_op), quiet_exporter(), torch.no_grad():
+        program = torch.onnx.export(
+            graph, example, dynamo=True, external_data=False, verbose=False,
+            input_names=[IMAGE_INPUT, RADAR_INPUT], output_names=[*OUTPUTS, *LOGIT_OUTPUTS],
+        )
     if program is None:
         raise ExportError("torch.onnx.export returned no program; torch >= 2.6 with the dynamo exporter is needed")
     program.save(str(out), external_data=False)

@@ -10,7 +10,9 @@ channel conv.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -103,6 +105,21 @@ class ModulatedDeformConv2d(nn.Module):
         exporting_node = torch.onnx.is_in_onnx_export() and self.onnx_op == "DeformConv"  # not a tensor value
         deform_conv = onnx_deform_conv if exporting_node else modulated_deform_conv2d
         return deform_conv(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.dilation)
+
+
+@contextlib.contextmanager
+def onnx_op_of(network: nn.Module, onnx_op: str) -> Iterator[None]:
+    """Every deformable layer of ``network`` exports as ``onnx_op`` inside the block; each gets its
+    own choice back after it, so an export leaves the caller's network as it was."""
+    layers = [layer for layer in network.modules() if isinstance(layer, ModulatedDeformConv2d)]
+    chosen_before = [layer.onnx_op for layer in layers]
+    for layer in layers:
+        layer.onnx_op = onnx_op
+    try:
+        yield
+    finally:
+        for layer, chosen in zip(layers, chosen_before):
+            layer.onnx_op = chosen
 
 
 class DeformableSpatialAttention(nn.Module):
