@@ -18,7 +18,7 @@ from training.model.coc import (
     ContextClusterStage,
     TokenGroupNorm,
     adaptive_pool_matrix,
-    aggregate,
+    aggregate_points,
     dispatch,
     from_tokens,
     hard_assign,
@@ -77,26 +77,35 @@ def test_hard_assign_keeps_only_the_best_centre() -> None:
 
 
 def test_aggregate_and_dispatch_match_the_equations() -> None:
-    """Eq. 1: f_m = (v_c + sum_{i in m} s_i v_i) / (1 + sum_{i in m} s_i); eq. 2: point i gets s_i f_m(i)."""
+    """Eq. 1 on values v = W x + b: f_m = (v_c + sum_{i in m} s_i v_i) / (1 + sum_{i in m} s_i), with
+    v_c the values' centre; eq. 2: point i gets s_i f_m(i) from every head, summed."""
     rng = generator(3)
-    batch, points, centres, dim = 2, 11, 3, 4
-    similarity = hard_assign(torch.rand(batch, points, centres, generator=rng, dtype=DOUBLE))
-    values = torch.randn(batch, points, dim, generator=rng, dtype=DOUBLE)
-    centre_values = torch.randn(batch, centres, dim, generator=rng, dtype=DOUBLE)
-    aggregated = aggregate(similarity, values, centre_values)
+    regions, points, heads, centres, dim, value_dim = 2, 11, 2, 3, 4, 5
+    similarity = hard_assign(torch.rand(regions, points, heads, centres, generator=rng, dtype=DOUBLE))
+    x = torch.randn(regions, points, dim, generator=rng, dtype=DOUBLE)
+    pool = torch.rand(centres, points, generator=rng, dtype=DOUBLE)
+    pool /= pool.sum(dim=1, keepdim=True)  # rows of a pooling matrix sum to one
+    weight = torch.randn(heads, value_dim, dim, generator=rng, dtype=DOUBLE)
+    bias = torch.randn(heads, value_dim, generator=rng, dtype=DOUBLE)
+    pooled = aggregate_points(similarity, x, pool @ x)
+    aggregated = torch.einsum("rhmc,hvc->rhmv", pooled, weight) + bias.view(1, heads, 1, value_dim)
     dispatched = dispatch(similarity, aggregated)
-    for b in range(batch):
-        owner = [int(similarity[b, i].argmax()) for i in range(points)]
-        for m in range(centres):
-            members = [i for i in range(points) if owner[i] == m]
-            total = centre_values[b, m].clone()
-            norm = 1.0
-            for i in members:
-                total += similarity[b, i, m] * values[b, i]
-                norm += float(similarity[b, i, m])
-            torch.testing.assert_close(aggregated[b, m], total / norm)
+    for r in range(regions):
+        for h in range(heads):
+            values = x[r] @ weight[h].T + bias[h]  # (points, value_dim)
+            owner = [int(similarity[r, i, h].argmax()) for i in range(points)]
+            for m in range(centres):
+                total = pool[m] @ values
+                norm = 1.0
+                for i in (i for i in range(points) if owner[i] == m):
+                    total = total + similarity[r, i, h, m] * values[i]
+                    norm += float(similarity[r, i, h, m])
+                torch.testing.assert_close(aggregated[r, h, m], total / norm)
         for i in range(points):
-            torch.testing.assert_close(dispatched[b, i], similarity[b, i, owner[i]] * aggregated[b, owner[i]])
+            expected = sum(
+                similarity[r, i, h].max() * aggregated[r, h, int(similarity[r, i, h].argmax())] for h in range(heads)
+            )
+            torch.testing.assert_close(dispatched[r, i], expected)
 
 
 def test_tokens_round_trip_and_region_order() -> None:

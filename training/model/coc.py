@@ -3,8 +3,8 @@
 A feature map is a set of points. Each region of the map proposes `proposals x proposals` centres
 (average pooling); every point joins its most similar centre (cosine similarity, sigmoid-scaled);
 a cluster's points are aggregated into one feature (paper eq. 1) and dispatched back to its points
-(eq. 2), independently per head (eq. 3). Aggregation and dispatch are matmuls (`sim @ value`,
-`sim^T @ out`): the same maths as the paper's sums, and fast.
+(eq. 2), independently per head (eq. 3). Aggregation and dispatch are matmuls (`s^T @ points`,
+`s @ cluster outputs`): the same maths as the paper's sums, and fast.
 """
 
 from __future__ import annotations
@@ -37,38 +37,37 @@ def region_centre_matrix(
     return (rows[:, None, :, None] * cols[None, :, None, :]).reshape(proposals * proposals, height * width)
 
 
-def cluster_similarity(points: Tensor, centres: Tensor, alpha: Tensor, beta: Tensor) -> Tensor:
-    """sigma(alpha * cos(point_i, centre_m) + beta), shape (B, N, M) for points (B, N, D), centres (B, M, D).
-
-    Points-major so that the assignment's argmax runs over the contiguous last axis (an argmax over
-    a strided axis of size 4 took a fifth of the forward time).
-    """
-    eps = 1e-12  # F.normalize's: x / max(|x|, eps)
-    lengths = points.norm(dim=-1, keepdim=True).clamp_min(eps) * centres.norm(dim=-1).clamp_min(eps).unsqueeze(1)
-    cosine = (points @ centres.transpose(1, 2)) / lengths  # normalising the (N, M) products, not the (N, D) points
-    return torch.sigmoid(torch.addcmul(beta, alpha, cosine))
-
-
 def hard_assign(similarity: Tensor) -> Tensor:
-    """Keep each point's similarity to its most similar centre only, zero elsewhere (argmax
-    compared with the centre indices: exactly one centre per point even on ties, and an ONNX graph
-    without a map-sized constant, which a scatter into ``zeros_like`` folds into the file)."""
+    """Keep each point's similarity to its most similar centre only (over the last axis), zero
+    elsewhere (argmax compared with the centre indices: exactly one centre per point even on ties,
+    and an ONNX graph without a map-sized constant, which a scatter into ``zeros_like`` folds into
+    the file)."""
     best = similarity.argmax(dim=-1, keepdim=True)
     centres = torch.arange(similarity.shape[-1], device=similarity.device)
     return similarity * (best == centres).to(similarity.dtype)
 
 
-def aggregate(similarity: Tensor, values: Tensor, centre_values: Tensor) -> Tensor:
-    """Paper eq. 1: f = (v_c + sum_i s_i v_i) / (1 + sum_i s_i) per cluster, with s the assigned
-    similarity (zero outside the cluster). similarity (B, N, M), values (B, N, D), centre_values
-    (B, M, D); returns (B, M, D)."""
-    weights = similarity.transpose(1, 2)
-    return (weights @ values + centre_values) / (weights.sum(dim=-1, keepdim=True) + 1.0)
+def aggregate_points(similarity: Tensor, points: Tensor, centres: Tensor) -> Tensor:
+    """Paper eq. 1 before the value projection: (c_m + sum_i s_i x_i) / (1 + sum_i s_i) per cluster.
+
+    The values are affine in the points (v = W x + b) and eq. 1's weights sum to one, so projecting
+    this gives eq. 1 on the values. similarity (R, N, H, M) with s zero outside the cluster, points
+    (R, N, C), centres (R, M, C) pooled from the points; returns (R, H, M, C).
+    """
+    regions, per_region, heads, proposals = similarity.shape
+    weights = similarity.reshape(regions, per_region, heads * proposals)
+    gathered = (weights.transpose(1, 2) @ points).view(regions, heads, proposals, -1)
+    mass = weights.sum(dim=1).view(regions, heads, proposals, 1)
+    return (gathered + centres.unsqueeze(1)) / (mass + 1.0)
 
 
-def dispatch(similarity: Tensor, aggregated: Tensor) -> Tensor:
-    """Paper eq. 2 (inner part): point i receives s_i * f of its cluster. Returns (B, N, D)."""
-    return similarity @ aggregated
+def dispatch(similarity: Tensor, cluster_outputs: Tensor) -> Tensor:
+    """Paper eq. 2: point i receives s_i times its cluster's output, summed over the heads (the
+    heads' concatenation followed by a linear layer is this sum). similarity (R, N, H, M),
+    cluster_outputs (R, H, M, O); returns (R, N, O)."""
+    regions, per_region, heads, proposals = similarity.shape
+    weights = similarity.reshape(regions, per_region, heads * proposals)
+    return weights @ cluster_outputs.reshape(regions, heads * proposals, -1)
 
 
 def to_tokens(x: Tensor, fold: int) -> Tensor:
@@ -88,7 +87,12 @@ def from_tokens(tokens: Tensor, fold: int, height: int, width: int) -> Tensor:
 
 class TokenGroupNorm(nn.Module):
     """GroupNorm with one group (CoC's norm) on tokens (B, T, C): statistics over all points and
-    channels of one sample, affine per channel. Per sample, so batch-independent."""
+    channels of one sample, affine per channel. Per sample, so batch-independent.
+
+    A block does not apply the affine to the map: it folds it into the linear map that follows
+    (`fold_into`), which saves a multiply and an add over the map and, unlike layer_norm's own
+    affine (a weight of the map's shape), puts no map-sized constant into an ONNX file.
+    """
 
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
         super().__init__()
@@ -96,41 +100,85 @@ class TokenGroupNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
         self.bias = nn.Parameter(torch.zeros(dim))
 
+    def normalize(self, x: Tensor) -> Tensor:
+        return F.layer_norm(x, x.shape[-2:], eps=self.eps)
+
+    def fold_into(self, weight: Tensor, bias: Tensor) -> tuple[Tensor, Tensor]:
+        """(W', b') with W' xhat + b' = W (gamma xhat + beta) + b for a linear map (W, b) after the norm."""
+        return weight * self.weight, torch.addmv(bias, weight, self.bias)
+
     def forward(self, x: Tensor) -> Tensor:
-        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-2:], eps=self.eps), self.weight)
+        return torch.addcmul(self.bias, self.normalize(x), self.weight)
 
 
 class ContextCluster(nn.Module):
     """The clustering token mixer: paper eqs. 1-3 on tokens (B, T, C), T = regions x N points, with
     `centre_pool` (M, N) giving a region's M centres from its N points; `project` is the FF of
-    eq. 2 (back to `dim`)."""
+    eq. 2 (back to `dim`).
+
+    Computed in point space. Features and values are affine in the points, so centres are pooled
+    from the points, cosines are point . (W_h^T centre_h) on C channels, eq. 1 aggregates points and
+    the value and output projections act on the few clusters. Only the point norms of the cosine
+    need the per-head features: at nano's stride 4 (16 channels, 4 heads of 32) the old
+    features-first graph wrote 16 times the block's input per block.
+    """
 
     def __init__(self, dim: int, heads: int, head_dim: int) -> None:
         super().__init__()
         self.heads, self.head_dim = heads, head_dim
-        # One matmul gives the similarity features (first half) and the values (second half).
+        # The similarity features (first half) and the values (second half) of every head.
         self.features_and_values = nn.Linear(dim, 2 * heads * head_dim)
         self.project = nn.Linear(heads * head_dim, dim)
         self.alpha = nn.Parameter(torch.ones(1))
         self.beta = nn.Parameter(torch.zeros(1))
 
-    def forward(self, x: Tensor, centre_pool: Tensor) -> Tensor:
+    def forward(self, x: Tensor, centre_pool: Tensor, norm: TokenGroupNorm, scale: Tensor) -> Tensor:
+        """Tokens (B, T, C) normalised without affine -> scale * CoC(gamma x + beta), with `norm`'s
+        affine (gamma, beta) and the block's layer scale `scale` (C,) folded into the weights.
+
+        Exact: the centres and eq. 1 are weighted means of the points (weights summing to one), so
+        the affine passes through them into the features and values projections."""
         batch, tokens, channels = x.shape
-        points_per_region = centre_pool.shape[1]
-        groups = self.heads * batch * (tokens // points_per_region)
-        # Eq. 3: each head clusters its own slice of channels; (head, sample, region) triples form the
-        # batch. One GEMM per (features | values, head) writes straight into that layout: a Linear
-        # followed by a permute copied every projected point once more (13 % of the forward).
-        weight = self.features_and_values.weight.view(2 * self.heads, self.head_dim, channels)
-        bias = self.features_and_values.bias.view(2 * self.heads, 1, self.head_dim)
-        points = x.reshape(1, batch * tokens, channels).expand(2 * self.heads, -1, -1)
-        split = torch.baddbmm(bias, points, weight.transpose(1, 2).contiguous())
-        split = split.view(2, groups, points_per_region, self.head_dim)
-        centres = centre_pool @ split  # centres of the similarity features and of the values
-        similarity = hard_assign(cluster_similarity(split[0], centres[0], self.alpha, self.beta))
-        out = dispatch(similarity, aggregate(similarity, split[1], centres[1]))
-        out = out.view(self.heads, batch * tokens, self.head_dim).transpose(0, 1)
-        return self.project(out.reshape(batch, tokens, self.heads * self.head_dim))
+        per_region = centre_pool.shape[1]
+        heads, head_dim = self.heads, self.head_dim
+        regions = batch * (tokens // per_region)
+        inner = heads * head_dim
+        points = x.reshape(regions, per_region, channels)
+        centres = centre_pool @ points  # (R, M, C)
+        weight, bias = norm.fold_into(self.features_and_values.weight, self.features_and_values.bias)
+        # Slices, not split: one output each, so the exporter folds them into constants.
+        weight_f, weight_v = weight[:inner], weight[inner:]
+        bias_f, bias_v = bias[:inner], bias[inner:]
+        similarity = hard_assign(self.similarity(points, centres, weight_f, bias_f))
+        # Eq. 1 on values, eq. 2's FF: cluster (h, m) outputs P_h (W_v,h x_hm + b_v,h), P_h = project's head-h columns.
+        head_project = self.project.weight.view(-1, heads, head_dim).permute(1, 2, 0)  # (H, D, O)
+        head_project = head_project * scale
+        value_to_output = weight_v.view(heads, head_dim, channels).transpose(1, 2) @ head_project  # (H, C, O)
+        value_bias = bias_v.view(heads, 1, head_dim) @ head_project  # (H, 1, O)
+        cluster_outputs = aggregate_points(similarity, points, centres) @ value_to_output + value_bias
+        out = dispatch(similarity, cluster_outputs) + self.project.bias * scale
+        return out.view(batch, tokens, -1)
+
+    def similarity(self, points: Tensor, centres: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        """sigma(alpha * cos(f_i, f_m) + beta) per head for features f = W_h x + b_h (paper, CoC),
+        (R, N, H, M) for points (R, N, C) and pooled centres (R, M, C)."""
+        regions, per_region, channels = points.shape
+        proposals = centres.shape[1]
+        heads, head_dim = self.heads, self.head_dim
+        head_weight = weight.view(heads, head_dim, channels)
+        centre_features = centres.unsqueeze(1) @ head_weight.transpose(1, 2) + bias.view(heads, 1, head_dim)
+        eps = 1e-12  # F.normalize's: x / max(|x|, eps)
+        # alpha f_i . f_m / |f_m| = x_i . probe_m + offset_m, probe_m = alpha W_h^T f_m / |f_m| (R, H, M, C).
+        centre_features = centre_features * (self.alpha / centre_features.norm(dim=-1, keepdim=True).clamp_min(eps))
+        probes = (centre_features @ head_weight).reshape(regions, heads * proposals, channels)
+        offsets = (centre_features @ bias.view(heads, head_dim, 1)).reshape(regions, 1, heads * proposals)
+        dots = torch.baddbmm(offsets, points, probes.transpose(1, 2))  # (R, N, H * M)
+        point_norms = F.linear(points, weight, bias).view(regions, per_region, heads, head_dim).norm(dim=-1)
+        # Each head's point norm repeated for its M centres by a 0/1 matmul: onnxruntime broadcasts
+        # over an inner axis of size M six times slower.
+        spread = torch.eye(heads, dtype=points.dtype, device=points.device).repeat_interleave(proposals, dim=1)
+        logits = dots / (point_norms.clamp_min(eps) @ spread) + self.beta
+        return torch.sigmoid(logits).view(regions, per_region, heads, proposals)
 
 
 class ContextClusterBlock(nn.Module):
@@ -146,8 +194,12 @@ class ContextClusterBlock(nn.Module):
         self.scale2 = nn.Parameter(torch.full((dim,), layer_scale))
 
     def forward(self, x: Tensor, centre_pool: Tensor) -> Tensor:
-        x = torch.addcmul(x, self.scale1, self.cluster(self.norm1(x), centre_pool))
-        return torch.addcmul(x, self.scale2, self.mlp(self.norm2(x)))
+        # The layer scales multiply the last linear maps' weights, not the map: one op less per branch.
+        # The norms' affines and the layer scales live in the neighbouring linear maps' weights.
+        x = x + self.cluster(self.norm1.normalize(x), centre_pool, self.norm1, self.scale1)
+        expand, activation, contract = self.mlp
+        hidden = activation(F.linear(self.norm2.normalize(x), *self.norm2.fold_into(expand.weight, expand.bias)))
+        return x + F.linear(hidden, contract.weight * self.scale2.unsqueeze(1), contract.bias * self.scale2)
 
 
 class ContextClusterStage(nn.Module):
