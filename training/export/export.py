@@ -67,7 +67,7 @@ class DeployableGraph(nn.Module):
         """(B, H, W, 3) uint8 BGR and (B, 4, H, W) REVP -> OUTPUTS + LOGIT_OUTPUTS."""
         # contiguous: a permuted NHWC tensor would run the eager network channels-last, 10x slower
         # (the exported graph is unaffected)
-        rgb = image_bgr.flip(-1).permute(0, 3, 1, 2).contiguous()
+        rgb = image_bgr.permute(0, 3, 1, 2).flip(1).contiguous()  # flipping NCHW planes: 3.5x faster in onnxruntime
         output = self.network(normalize_images(rgb), radar)
         decoded = decode_outputs(output.detection, self.strides)
         seg_logits = output.segmentation
