@@ -13,7 +13,14 @@ from onnx import helper, numpy_helper
 
 from edge_runtime.model_metadata import ModelMetadata
 from training import cli as train_cli
-from training.export.quantize import QuantizeError, calibration_indices, chunk_size, fine_convs, tail_nodes
+from training.export.quantize import (
+    QuantizeError,
+    calibration_indices,
+    chunk_size,
+    fine_convs,
+    norm_only_gemms,
+    tail_nodes,
+)
 
 MODEL = "asy-vrnet-nano"
 SEG_BIAS = "network.segmentation_head.classify.bias"
@@ -139,6 +146,26 @@ def test_fine_convs_are_those_at_the_given_stride_or_finer() -> None:
     assert fine_convs(model, 16, 0) == []
     with pytest.raises(QuantizeError, match="'full' has no inferred output shape"):
         fine_convs(helper.make_model(graph), 16, 4)
+
+
+def test_gemms_feeding_only_norms_stay_fp32() -> None:
+    """features -> reshape -> ReduceL2 is the clustering's norm path; a Gemm whose output also
+    feeds anything else (here an Add) is left to the quantiser."""
+    value = helper.make_tensor_value_info
+    weights = [numpy_helper.from_array(np.ones((4, 8), np.float32), "w"),
+               numpy_helper.from_array(np.array([2, 4, 2, 2], np.int64), "shape")]
+    nodes = [
+        helper.make_node("Gemm", ["x", "w"], ["f"], name="features"),
+        helper.make_node("Reshape", ["f", "shape"], ["heads"], name="split_heads"),
+        helper.make_node("ReduceL2", ["heads"], ["norms"], name="norms", axes=[-1], keepdims=0),
+        helper.make_node("Gemm", ["x", "w"], ["g"], name="mixed"),
+        helper.make_node("ReduceL2", ["g"], ["g_norm"], name="g_norm", axes=[-1], keepdims=0),
+        helper.make_node("Add", ["g", "g"], ["y"], name="add"),
+    ]
+    graph = helper.make_graph(nodes, "g", [value("x", onnx.TensorProto.FLOAT, [2, 4])],
+                              [value(name, onnx.TensorProto.FLOAT, None) for name in ("norms", "g_norm", "y")],
+                              weights)
+    assert norm_only_gemms(helper.make_model(graph)) == ["features"]
 
 
 def test_calibration_frames_are_seeded_and_bounded() -> None:

@@ -165,6 +165,26 @@ def fine_convs(model: "onnx.ModelProto", input_height: int, max_stride: int) -> 
     return names
 
 
+def norm_only_gemms(model: "onnx.ModelProto") -> list[str]:
+    """Gemms whose output reaches nothing but ReduceL2 (through reshapes): the clustering's point
+    features, computed only for the cosine's norms. In INT8 each dequantises its (points x heads x
+    32) output again before the norm, which costs more than the INT8 product saves (side by side,
+    the bundled model's INT8 ran 13.6 % slower than its FP32 with them, 7.7 % without) and rounds
+    the norms."""
+    consumers: dict[str, list["onnx.NodeProto"]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+
+    def only_norms(tensor: str) -> bool:
+        users = consumers.get(tensor, [])
+        return bool(users) and all(
+            user.op_type == "ReduceL2" or (user.op_type == "Reshape" and only_norms(user.output[0])) for user in users
+        )
+
+    return [node.name for node in model.graph.node if node.op_type == "Gemm" and only_norms(node.output[0])]
+
+
 def named_nodes(model: "onnx.ModelProto", keep_fp32: Iterable[str]) -> list[str]:
     """Node names for ``keep_fp32`` entries, each a node name or an op type (all nodes of it)."""
     names: list[str] = []
@@ -181,7 +201,7 @@ class QuantizeResult:
     path: Path
     metadata: ModelMetadata  # the INT8 file's, before the gate adds its result
     calibration_frames: int
-    fp32_nodes: int  # kept FP32: the tail, --fp32-stride and --keep-fp32
+    fp32_nodes: int  # kept FP32: the tail, --fp32-stride, the norms' Gemms and --keep-fp32
     convs: int
     quantized_convs: int
 
@@ -225,7 +245,8 @@ def quantize_model(
         quant_pre_process(str(model), str(prepared), skip_symbolic_shape=True)
         graph = onnx.load(str(prepared))
         fine = fine_convs(graph, metadata.input_size[1], fp32_stride)
-        excluded = sorted(set(tail_nodes(graph)) | set(fine) | set(named_nodes(graph, keep_fp32)))
+        excluded = sorted(set(tail_nodes(graph)) | set(fine) | set(norm_only_gemms(graph))
+                          | set(named_nodes(graph, keep_fp32)))
         reader = FrameReader(dataset, indices, progress)
         with quiet_quantizer():
             quantize_static(
