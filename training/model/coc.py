@@ -85,7 +85,9 @@ def from_tokens(tokens: Tensor, fold: int, height: int, width: int) -> Tensor:
     """Inverse of `to_tokens`."""
     batch, _, channels = tokens.shape
     x = tokens.reshape(batch, fold, fold, height // fold, width // fold * channels).transpose(2, 3)
-    return x.reshape(batch, height * width, channels).transpose(1, 2).reshape(batch, channels, height, width)
+    x = x.reshape(batch, height * width, channels).transpose(1, 2)
+    # contiguous: a channels-last view would run the eager convolutions after it channels-last, slower
+    return x.contiguous().view(batch, channels, height, width)
 
 
 class TokenGroupNorm(nn.Module):
