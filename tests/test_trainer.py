@@ -177,15 +177,18 @@ def test_ema_ramps_its_decay_and_averages() -> None:
 
 
 def test_overfits_a_tiny_batch(blocks_root: Path, tmp_path: Path) -> None:
-    """40 steps on one batch of two frames: the unweighted sum of the four losses more than halves
-    (the mean of the last 5 steps against the first; the recipe's SGD, lr 5e-3, no warm-up)."""
+    """120 steps on one batch of two frames: the unweighted sum of the four losses more than halves
+    (the mean of the last 5 steps against the first; the recipe's SGD, no warm-up).
+
+    lr 1e-3: at 5e-3 the losses spike as SimOTA reassigns, so whether 40 steps halved them was a
+    coin toss over seeds (4 of 8 failed); at 1e-3 they fall smoothly (0.4 of the start here)."""
     config = tiny_config().replace("data", augment=False).replace(
-        "optim", lr=0.005, lr_reference_batch=2, warmup_epochs=0.0, min_lr_ratio=1.0
+        "optim", lr=0.001, lr_reference_batch=2, warmup_epochs=0.0, min_lr_ratio=1.0
     )
     trainer = Trainer(config, blocks_root, tmp_path / "run")
     batch = next(iter(trainer.train_loader))
     sums = []
-    for _ in range(40):
+    for _ in range(120):
         result = trainer.train_step(batch)
         sums.append(sum(result[task] for task in ("box", "obj", "cls", "seg")))
     assert all(math.isfinite(s) for s in sums)
