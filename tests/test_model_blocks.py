@@ -122,7 +122,9 @@ def test_token_group_norm_equals_group_norm_with_one_group() -> None:
     norm = TokenGroupNorm(5)
     norm.load_state_dict(reference.state_dict())
     expected = reference(x)
-    torch.testing.assert_close(from_tokens(norm(to_tokens(x, 1)), 1, 6, 4), expected, atol=1e-5, rtol=1e-5)
+    # as the blocks use it: normalised tokens, the affine folded into the next linear map (here identity)
+    tokens = F.linear(norm.normalize(to_tokens(x, 1)), *norm.fold_into(torch.eye(5), torch.zeros(5)))
+    torch.testing.assert_close(from_tokens(tokens, 1, 6, 4), expected, atol=1e-5, rtol=1e-5)
 
 
 def naive_context_cluster(

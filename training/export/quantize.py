@@ -124,13 +124,19 @@ def chunk_size(frames: int) -> int:
     return max(d for d in range(1, MAX_CALIBRATION_CHUNK + 1) if frames % d == 0)
 
 
-def tail_nodes(model: "onnx.ModelProto") -> list[str]:
-    """Nodes from which no convolution or matmul is reachable downstream: the last convolutions and
-    the decoding after them."""
+def consumer_indices(model: "onnx.ModelProto") -> dict[str, list[int]]:
+    """Tensor name -> indices of the nodes that read it."""
     consumers: dict[str, list[int]] = {}
     for index, node in enumerate(model.graph.node):
         for name in node.input:
             consumers.setdefault(name, []).append(index)
+    return consumers
+
+
+def tail_nodes(model: "onnx.ModelProto") -> list[str]:
+    """Nodes from which no convolution or matmul is reachable downstream: the last convolutions and
+    the decoding after them."""
+    consumers = consumer_indices(model)
     feeds_compute = [False] * len(model.graph.node)
     for index in reversed(range(len(model.graph.node))):  # ONNX graphs are topologically sorted
         node = model.graph.node[index]
@@ -171,13 +177,10 @@ def norm_only_gemms(model: "onnx.ModelProto") -> list[str]:
     32) output again before the norm, which costs more than the INT8 product saves (side by side,
     the bundled model's INT8 ran 13.6 % slower than its FP32 with them, 7.7 % without) and rounds
     the norms."""
-    consumers: dict[str, list["onnx.NodeProto"]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    consumers = consumer_indices(model)
 
     def only_norms(tensor: str) -> bool:
-        users = consumers.get(tensor, [])
+        users = [model.graph.node[index] for index in consumers.get(tensor, [])]
         return bool(users) and all(
             user.op_type == "ReduceL2" or (user.op_type == "Reshape" and only_norms(user.output[0])) for user in users
         )

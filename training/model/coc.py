@@ -94,9 +94,10 @@ class TokenGroupNorm(nn.Module):
     """GroupNorm with one group (CoC's norm) on tokens (B, T, C): statistics over all points and
     channels of one sample, affine per channel. Per sample, so batch-independent.
 
-    A block does not apply the affine to the map: it folds it into the linear map that follows
-    (`fold_into`), which saves a multiply and an add over the map and, unlike layer_norm's own
-    affine (a weight of the map's shape), puts no map-sized constant into an ONNX file.
+    The affine is never applied to the map: `normalize` gives the normalised tokens and `fold_into`
+    moves (gamma, beta) into the linear map that follows. That saves a multiply and an add over the
+    map and, unlike layer_norm's own affine (a weight of the map's shape), puts no map-sized
+    constant into an ONNX file.
     """
 
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
@@ -111,9 +112,6 @@ class TokenGroupNorm(nn.Module):
     def fold_into(self, weight: Tensor, bias: Tensor) -> tuple[Tensor, Tensor]:
         """(W', b') with W' xhat + b' = W (gamma xhat + beta) + b for a linear map (W, b) after the norm."""
         return weight * self.weight, torch.addmv(bias, weight, self.bias)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.addcmul(self.bias, self.normalize(x), self.weight)
 
 
 class ContextCluster(nn.Module):
@@ -156,8 +154,7 @@ class ContextCluster(nn.Module):
         bias_f, bias_v = bias[:inner], bias[inner:]
         similarity = hard_assign(self.similarity(points, centres, weight_f, bias_f))
         # Eq. 1 on values, eq. 2's FF: cluster (h, m) outputs P_h (W_v,h x_hm + b_v,h), P_h = project's head-h columns.
-        head_project = self.project.weight.view(-1, heads, head_dim).permute(1, 2, 0)  # (H, D, O)
-        head_project = head_project * scale
+        head_project = self.project.weight.view(-1, heads, head_dim).permute(1, 2, 0) * scale  # (H, D, O)
         value_to_output = weight_v.view(heads, head_dim, channels).transpose(1, 2) @ head_project  # (H, C, O)
         value_bias = bias_v.view(heads, 1, head_dim) @ head_project  # (H, 1, O)
         cluster_outputs = aggregate_points(similarity, points, centres) @ value_to_output + value_bias
@@ -199,8 +196,8 @@ class ContextClusterBlock(nn.Module):
         self.scale2 = nn.Parameter(torch.full((dim,), layer_scale))
 
     def forward(self, x: Tensor, centre_pool: Tensor) -> Tensor:
-        # The layer scales multiply the last linear maps' weights, not the map: one op less per branch.
-        # The norms' affines and the layer scales live in the neighbouring linear maps' weights.
+        # The norms' affines and the layer scales live in the neighbouring linear maps' weights, not
+        # on the map: two ops less per branch.
         x = x + self.cluster(self.norm1.normalize(x), centre_pool, self.norm1, self.scale1)
         expand, activation, contract = self.mlp
         hidden = activation(F.linear(self.norm2.normalize(x), *self.norm2.fold_into(expand.weight, expand.bias)))
