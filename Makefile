@@ -16,7 +16,7 @@ $(VENV)/.runtime-installed: $(VENV)/bin/python pyproject.toml constraints.txt
 	touch $@
 
 $(VENV)/.all-installed: $(VENV)/bin/python pyproject.toml constraints.txt
-	$(PIP) -e ".[train,dev]"
+	$(PIP) -e ".[train,dev,openvino]"
 	touch $(VENV)/.runtime-installed $@
 
 install-runtime: $(VENV)/.runtime-installed

@@ -220,7 +220,7 @@ class SupervisorConfig:
     restart_backoff_s: Positive
     max_backoff_s: Positive
     heartbeat_timeout_s: Positive
-    startup_timeout_s: Positive  # a process's first heartbeat may take this long (model loading)
+    startup_timeout_s: Positive  # silence allowed while a process says "starting" (model loading, compiling)
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,15 @@ Outputs, for A anchors over the three strides, in input pixels and before NMS:
 
 Execution providers come from configuration (CPU by default). A provider this onnxruntime build
 does not have, or that fails to start, falls back to CPU with one warning line; a name no
-onnxruntime knows is an error.
+onnxruntime knows is an error. Providers that ship as a plugin library in a package of their own
+(OpenVINO: ``onnxruntime-ep-openvino``, the ``openvino`` extra) are loaded into onnxruntime when
+first asked for.
 """
 
 from __future__ import annotations
 
+import importlib
+import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,9 +40,18 @@ log = logging.getLogger(__name__)
 
 RADAR_CHANNELS = 4
 CPU = "CPUExecutionProvider"
+OPENVINO = "OpenVINOExecutionProvider"
 
 # A provider as onnxruntime takes it: a name, or (name, options).
 ProviderSpec = str | tuple[str, Mapping[str, Any]]
+
+# Providers shipped as a plugin library (onnxruntime >= 1.23 loads them at run time): the package
+# that has the library, and what to install.
+PLUGIN_PACKAGES: dict[str, tuple[str, str]] = {
+    OPENVINO: ("onnxruntime_ep_openvino", "pip install 'usv-edge[openvino]' (onnxruntime-ep-openvino)"),
+}
+# Plugin providers this process loaded; their sessions are built from devices, not from names.
+_loaded_plugins: set[str] = set()
 
 
 class ModelLoadError(ValueError):
@@ -77,6 +90,19 @@ def canonical_provider(name: str) -> str:
     )
 
 
+def load_plugin(name: str) -> None:
+    """Load a plugin provider's library into onnxruntime once per process, if its package is installed."""
+    if name not in PLUGIN_PACKAGES or name in _loaded_plugins or name in ort.get_available_providers():
+        return  # not a plugin, loaded already, or built into this onnxruntime
+    package, _ = PLUGIN_PACKAGES[name]
+    try:
+        library = importlib.import_module(package).get_library_path()
+    except ImportError:
+        return  # reported as not available, with the install hint
+    ort.register_execution_provider_library(name, library)
+    _loaded_plugins.add(name)
+
+
 def resolve_providers(requested: Sequence[ProviderSpec]) -> list[ProviderSpec]:
     """The requested providers this build has, in order, CPU last; a missing one is logged once."""
     if isinstance(requested, str):
@@ -85,13 +111,17 @@ def resolve_providers(requested: Sequence[ProviderSpec]) -> list[ProviderSpec]:
         (canonical_provider(provider_name(s)), dict(s[1])) if not isinstance(s, str) else canonical_provider(s)
         for s in requested
     ]
+    for spec in specs:
+        load_plugin(provider_name(spec))
     available = set(ort.get_available_providers())
     usable = [s for s in specs if provider_name(s) in available]
     missing = [provider_name(s) for s in specs if provider_name(s) not in available]
     if missing:
+        hints = [PLUGIN_PACKAGES[name][1] for name in missing if name in PLUGIN_PACKAGES]
         log.warning(
-            "execution provider(s) %s not available in this onnxruntime build (it has %s); using %s",
+            "execution provider(s) %s not available in this onnxruntime build (it has %s); using %s%s",
             ", ".join(missing), ", ".join(sorted(available)), ", ".join([provider_name(s) for s in usable] or [CPU]),
+            f" (to add it: {'; '.join(hints)})" if hints else "",
         )
     if CPU not in [provider_name(s) for s in usable]:
         usable.append(CPU)
@@ -112,6 +142,29 @@ def session_options(intra_op_threads: int, spinning: bool) -> ort.SessionOptions
     return options
 
 
+def add_plugin_provider(options: ort.SessionOptions, spec: ProviderSpec, threads: int) -> bool:
+    """Put a loaded plugin provider on ``options`` for the device its ``device_type`` option names
+    (CPU by default); False, with one warning line, when the machine has no such device.
+
+    OpenVINO on a CPU with bf16 units (AMX, AVX512-BF16) computes in bf16 unless told otherwise:
+    not the model that export verified and the accuracy gate measured. So it is pinned to f32 and
+    to the session's thread count unless the options carry their own ``load_config``."""
+    name = provider_name(spec)
+    provider_options = {} if isinstance(spec, str) else dict(spec[1])
+    device_type = str(provider_options.pop("device_type", "CPU")).upper()
+    devices = [d for d in ort.get_ep_devices() if d.ep_name == name and d.device.type.name == device_type]
+    if not devices:
+        found = sorted({d.device.type.name for d in ort.get_ep_devices() if d.ep_name == name})
+        log.warning("execution provider %s has no %s device here (it has %s); using %s",
+                    name, device_type, ", ".join(found) or "none", CPU)
+        return False
+    if name == OPENVINO and "load_config" not in provider_options:
+        pinned = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": str(threads)}
+        provider_options["load_config"] = json.dumps({device_type: pinned})
+    options.add_provider_for_devices(devices[:1], {key: str(value) for key, value in provider_options.items()})
+    return True
+
+
 def create_session(
     path: str | Path,
     *,
@@ -124,8 +177,17 @@ def create_session(
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such model file (export one with `usv-train export`)")
     chosen = resolve_providers(providers)
+    options = session_options(intra_op_threads, spinning)
+    plugins = [s for s in chosen if provider_name(s) in _loaded_plugins]
+    if plugins:  # onnxruntime takes plugin providers by device, and then no list of names
+        skipped = [provider_name(s) for s in chosen if s not in plugins and provider_name(s) != CPU]
+        if skipped:
+            log.warning("execution provider(s) %s not used: a session with plugin provider %s falls back to %s only",
+                        ", ".join(skipped), provider_name(plugins[0]), CPU)
+        chosen = [s for s in plugins if add_plugin_provider(options, s, intra_op_threads)] + [CPU]
+    by_device = provider_name(chosen[0]) in _loaded_plugins
     try:
-        session = ort.InferenceSession(str(path), session_options(intra_op_threads, spinning), providers=chosen)
+        session = ort.InferenceSession(str(path), options, **({} if by_device else {"providers": chosen}))
     except Exception as error:  # onnxruntime raises its own exception types
         raise ModelLoadError(f"{path}: onnxruntime cannot load this model ({type(error).__name__}: {error})") from None
     active = session.get_providers()

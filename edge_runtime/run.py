@@ -111,7 +111,7 @@ def status_line(supervisor: Supervisor, elapsed_s: int) -> str:
     from edge_runtime.runtime.health import read_health
 
     names = list(supervisor.children)
-    health = read_health(supervisor.instance, names, supervisor.config.supervisor.heartbeat_timeout_s)
+    health = read_health(supervisor.instance, names, supervisor.config.supervisor)
     rates: dict[str, float] = {}
     drops = 0
     for record in health.values():

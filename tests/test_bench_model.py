@@ -48,6 +48,16 @@ def test_bench_model_table_without_torch(exported: Path, capsys: pytest.CaptureF
     assert len(rows) == 1 and "64x64" in rows[0] and not any("pytorch" in line for line in lines)
 
 
+
+def test_bench_model_compares_providers_side_by_side(exported: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    assert edge_cli.main(["bench", "model", "--model", str(exported), "--compare-provider", "openvino", "--runs", "2",
+                          "--warmup", "0", "--no-torch", "--camera-size", "160x90", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["results"]
+    assert [row["providers"][0] for row in rows] == ["CPUExecutionProvider", "OpenVINOExecutionProvider"]
+    assert rows[0]["label"] == f"{exported.name} (fp32, CPU)" and rows[1]["label"] == f"{exported.name} (fp32, OpenVINO)"
+    assert all(0 < row["inference_ms"]["median"] for row in rows)
+
 def test_bench_model_names_a_missing_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     missing = tmp_path / "absent.onnx"
     assert edge_cli.main(["bench", "model", "--model", str(missing), "--runs", "1"]) == 2

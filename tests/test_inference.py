@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +56,47 @@ def test_unknown_provider_is_a_clear_error(exported: Path) -> None:
     with pytest.raises(ValueError, match="unknown execution provider 'WarpDriveExecutionProvider'.*CUDAExecutionProvider"):
         create_session(exported, providers=["WarpDriveExecutionProvider"])
 
+
+
+def test_openvino_plugin_runs_the_model_as_the_cpu_does(exported: Path, caplog: pytest.LogCaptureFixture) -> None:
+    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    with caplog.at_level(logging.WARNING, logger="edge_runtime.inference"):
+        openvino = OnnxModel(exported, providers=["openvino"])
+    assert not caplog.records, [r.getMessage() for r in caplog.records]
+    assert openvino.providers == ["OpenVINOExecutionProvider", CPU]
+    cpu = OnnxModel(exported)
+    sample = SyntheticWorld(SynthConfig(width=160, height=90, seed=3)).frame(0)
+    image, revp = prepare_inputs(sample, cpu.metadata)
+    expected, got = cpu.run(image, revp), openvino.run(image, revp)
+    # f32 agreement: OpenVINO is pinned to f32 (bf16, its default on CPUs with AMX, moves boxes by ~1e-2 px)
+    assert np.abs(got.boxes - expected.boxes).max() < 1e-3
+    assert np.abs(got.obj - expected.obj).max() < 1e-5 and np.abs(got.cls - expected.cls).max() < 1e-5
+    assert (got.seg_map == expected.seg_map).mean() >= 0.999
+
+
+def test_plugin_provider_without_its_device_or_package_falls_back_to_cpu(
+    exported: Path, caplog: pytest.LogCaptureFixture, tmp_path: Path
+) -> None:
+    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    import onnxruntime as ort
+
+    present = {d.device.type.name for d in ort.get_ep_devices() if d.ep_name == "OpenVINOExecutionProvider"}
+    absent = next(kind for kind in ("NPU", "GPU", "FPGA") if kind not in present)
+    with caplog.at_level(logging.WARNING, logger="edge_runtime.inference"):
+        session, _ = create_session(exported, providers=[("openvino", {"device_type": absent.lower()})])
+    assert session.get_providers() == [CPU]
+    assert len(caplog.records) == 1 and f"no {absent} device" in caplog.records[0].getMessage()
+    # A process where the plugin's package cannot be imported: CPU, and the warning says what to install.
+    script = (
+        "import sys, logging; sys.modules['onnxruntime_ep_openvino'] = None; logging.basicConfig()\n"
+        "from edge_runtime.inference import create_session\n"
+        f"session, _ = create_session({str(exported)!r}, providers=['openvino'])\n"
+        "print(session.get_providers())"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == str([CPU])
+    assert "OpenVINOExecutionProvider not available" in result.stderr and "onnxruntime-ep-openvino" in result.stderr
 
 def test_short_provider_names_and_session_options(exported: Path, caplog: pytest.LogCaptureFixture) -> None:
     assert canonical_provider("tensorrt") == "TensorrtExecutionProvider"

@@ -10,6 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from edge_runtime.config import SupervisorConfig
 from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.shm import unlink_instance
 
@@ -34,21 +35,38 @@ def busy_reporter(instance: str, seconds: float) -> None:
     reporter.publish()
 
 
+def timeouts(heartbeat_s: float, startup_s: float = 60.0) -> SupervisorConfig:
+    return SupervisorConfig(restart_backoff_s=1.0, max_backoff_s=5.0, heartbeat_timeout_s=heartbeat_s, startup_timeout_s=startup_s)
+
+
 def test_another_process_reads_the_record_then_sees_it_go_stale(instance: str) -> None:
     assert read_health(instance, ["worker"]) == {"worker": None}
     child = multiprocessing.get_context("spawn").Process(target=busy_reporter, args=(instance, 1.5))
     child.start()
     child.join(60)
     assert child.exitcode == 0
-    health = read_health(instance, ["worker"], stale_after_s=30)["worker"]
+    health = read_health(instance, ["worker"], timeouts(heartbeat_s=30))["worker"]
     assert health["pid"] == child.pid and health["state"] == "ok"
     assert 20 < health["counters"]["frames"] < 160
     assert 10 < health["rates_hz"]["frames"] < 110
     assert health["cpu_percent"] > 0 and health["rss_mb"] > 10
     time.sleep(0.3)
-    stale = read_health(instance, ["worker"], stale_after_s=0.2)["worker"]
+    stale = read_health(instance, ["worker"], timeouts(heartbeat_s=0.2))["worker"]
     assert stale["state"] == "failed" and stale["age_s"] > 0.2
     assert stale["reason"].startswith("no heartbeat for") and "last state ok" in stale["reason"]
+
+
+def test_a_starting_record_goes_stale_only_after_the_startup_timeout(instance: str) -> None:
+    reporter = HealthReporter(instance, "perception")  # "starting" until its model is loaded
+    time.sleep(0.3)
+    starting = read_health(instance, ["perception"], timeouts(heartbeat_s=0.2, startup_s=30))["perception"]
+    assert starting["state"] == "starting" and starting["age_s"] > 0.2
+    late = read_health(instance, ["perception"], timeouts(heartbeat_s=0.2, startup_s=0.25))["perception"]
+    assert late["state"] == "failed" and "last state starting" in late["reason"]
+    reporter.set_state("ok")
+    time.sleep(0.3)
+    assert read_health(instance, ["perception"], timeouts(heartbeat_s=0.2, startup_s=30))["perception"]["state"] == "failed"
+    reporter.close()
 
 
 def test_latency_percentiles_states_and_period(instance: str) -> None:

@@ -44,6 +44,22 @@ def hangs_after_a_while(config: object, instance: str, name: str) -> None:
     time.sleep(120)
 
 
+def loads_slowly(config: object, instance: str, name: str) -> None:
+    """Says "starting", then is silent for 2 s (a model compiling), then beats: as perception does."""
+    health = HealthReporter(instance, name)
+    time.sleep(2.0)
+    health.set_state("ok")
+    while True:
+        health.beat()
+        time.sleep(0.05)
+
+
+def never_gets_going(config: object, instance: str, name: str) -> None:
+    """Says "starting" once and is never heard from again."""
+    HealthReporter(instance, name)
+    time.sleep(120)
+
+
 def ignores_sigterm(config: object, instance: str, name: str) -> None:
     """A straggler: beats, but ignores SIGTERM, so only SIGKILL ends it."""
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -123,6 +139,28 @@ def test_a_stuck_process_is_killed_for_its_missed_heartbeat(caplog: pytest.LogCa
     finally:
         supervisor.stop()
 
+
+
+def test_a_starting_process_may_be_silent_for_the_startup_timeout(caplog: pytest.LogCaptureFixture) -> None:
+    """Silent past the 1 s heartbeat timeout while it says "starting" (loading its model): not killed.
+    Silent past the 3 s startup timeout: killed, and the reason says it was still starting."""
+    instance = f"test_{uuid.uuid4().hex[:10]}"
+    specs = [ProcessSpec("slow", f"{__name__}:loads_slowly", False, always),
+             ProcessSpec("silent", f"{__name__}:never_gets_going", False, always)]
+    supervisor = Supervisor(config_from_toml(FAST + "startup_timeout_s = 3.0\n"), instance, specs)
+    caplog.set_level(logging.INFO, logger="edge_runtime.runtime.supervisor")
+    supervisor.start()
+    try:
+        silent = wait_until(lambda: supervisor.processes()["silent"]["pid"], 5)
+        started = time.monotonic()
+        wait_until(lambda: supervisor.processes()["silent"]["restarts"] == 1, 30, supervisor.poll)
+        assert time.monotonic() - started >= 2.5  # the startup timeout, not the 1 s heartbeat timeout
+        assert f"silent (pid {silent}) missed heartbeat: no health record for" in caplog.text
+        assert "(state starting)" in caplog.text
+        slow = supervisor.processes()["slow"]
+        assert slow["restarts"] == 0 and read_health(instance, ["slow"], supervisor.config.supervisor)["slow"]["state"] == "ok"
+    finally:
+        supervisor.stop()
 
 SUPERVISED = textwrap.dedent('''
     import logging, sys

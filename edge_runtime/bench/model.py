@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 examples:
   usv-edge bench model --model model.onnx --model model.int8.onnx
   usv-edge bench model --model model.onnx --threads 4 --runs 200 --json
-  usv-edge bench model --model model.onnx --provider cuda --no-torch""",
+  usv-edge bench model --model model.onnx --provider cuda --no-torch
+  usv-edge bench model --model model.onnx --compare-provider openvino --no-torch   # CPU and OpenVINO side by side""",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--model", action="append", type=Path, default=[], metavar="FILE.onnx",
@@ -70,6 +71,9 @@ examples:
     parser.add_argument("--provider", action="append", default=[], metavar="NAME",
                         help="onnxruntime execution provider, in order of preference (e.g. cuda, tensorrt, "
                              "openvino; default CPU); a missing one falls back to CPU with a warning")
+    parser.add_argument("--compare-provider", action="append", default=[], metavar="NAME",
+                        help="time every model once more on this provider (CPU fallback), side by side with the "
+                             "--provider run; repeat to compare several")
     parser.add_argument("--camera-size", type=parse_wh, default=(1920, 1080), metavar="WxH",
                         help="size of the synthetic camera frames that preprocessing letterboxes (default 1920x1080)")
     parser.add_argument("--spinning", action="store_true",
@@ -126,15 +130,17 @@ def build_candidates(args: argparse.Namespace) -> tuple[list[Candidate], list[di
     from edge_runtime.inference import CPU, OnnxModel
 
     candidates = []
+    provider_lists = [args.provider or [CPU], *([name] for name in args.compare_provider)]
     for path in args.model:
-        model = OnnxModel(path, providers=args.provider or (CPU,), intra_op_threads=args.threads,
-                          spinning=args.spinning)
-        meta = model.metadata
-        candidates.append(Candidate(
-            f"{path.name} ({meta.precision})", "onnxruntime", model, meta,
-            {"model": str(path), "precision": meta.precision, "input_size": list(meta.input_size),
-             "providers": model.providers},
-        ))
+        for providers in provider_lists:
+            model = OnnxModel(path, providers=providers, intra_op_threads=args.threads, spinning=args.spinning)
+            meta = model.metadata
+            on = f", {model.providers[0].removesuffix('ExecutionProvider')}" if len(provider_lists) > 1 else ""
+            candidates.append(Candidate(
+                f"{path.name} ({meta.precision}{on})", "onnxruntime", model, meta,
+                {"model": str(path), "precision": meta.precision, "input_size": list(meta.input_size),
+                 "providers": model.providers},
+            ))
     skipped: list[dict[str, str]] = []
     if not args.no_torch:
         factories, skipped = load_backends()

@@ -234,8 +234,8 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
                 health.tick("preview")
         if now >= next_status:
             next_status = now + status_period
-            records = read_health(instance, [s.name for s in specs], config.supervisor.heartbeat_timeout_s)
-            supervisor = read_health(instance, [SUPERVISOR], config.supervisor.heartbeat_timeout_s)[SUPERVISOR]
+            records = read_health(instance, [s.name for s in specs], config.supervisor)
+            supervisor = read_health(instance, [SUPERVISOR], config.supervisor)[SUPERVISOR]
             if supervisor is not None:  # absent when a process runs on its own (tests, debugging)
                 records[SUPERVISOR] = supervisor
             age = None if latest_ns is None else (time.monotonic_ns() - latest_ns) / 1e9

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from edge_runtime.config import SupervisorConfig
 from edge_runtime.runtime.shm import LatestRing, ring_name
 from edge_runtime.runtime.stamps import Stamp
 
@@ -185,11 +186,17 @@ class HealthReporter:
         self._ring.close()
 
 
-def read_health(instance: str, names: Iterable[str], stale_after_s: float | None = None) -> dict[str, dict | None]:
+def silence_limit_s(record: dict, timeouts: SupervisorConfig) -> float:
+    """How long a process may go without a health record: the startup timeout while it still says
+    ``starting`` (loading a model, compiling it for OpenVINO, takes seconds), the heartbeat timeout after."""
+    return timeouts.startup_timeout_s if record.get("state") == "starting" else timeouts.heartbeat_timeout_s
+
+
+def read_health(instance: str, names: Iterable[str], timeouts: SupervisorConfig | None = None) -> dict[str, dict | None]:
     """Each process's latest health record (None: it never published, or its ring is unreadable).
 
-    With ``stale_after_s``, a record older than that is reported with state ``failed`` and a
-    reason saying how long the process has been silent (it is dead or stuck).
+    With ``timeouts``, a record older than its ``silence_limit_s`` is reported with state ``failed``
+    and a reason saying how long the process has been silent (it is dead or stuck).
     """
     result: dict[str, dict | None] = {}
     now_ns = time.monotonic_ns()
@@ -203,7 +210,7 @@ def read_health(instance: str, names: Iterable[str], stale_after_s: float | None
         health = _decode(name, record.payload) if record is not None else None
         if health is not None:
             health["age_s"] = round((now_ns - int(health.get("alive_mono_ns", 0))) / 1e9, 3)
-            if stale_after_s is not None and health["age_s"] > stale_after_s:
+            if timeouts is not None and health["age_s"] > silence_limit_s(health, timeouts):
                 health["reason"] = (f"no heartbeat for {health['age_s']:.1f} s (last state {health.get('state')}"
                                     + (f": {health['reason']}" if health.get("reason") else "") + ")")
                 health["state"] = "failed"

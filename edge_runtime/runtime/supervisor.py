@@ -22,7 +22,7 @@ from multiprocessing.process import BaseProcess
 
 from edge_runtime.config import RuntimeConfig
 from edge_runtime.runtime import lifecycle
-from edge_runtime.runtime.health import HealthReporter, read_health
+from edge_runtime.runtime.health import HealthReporter, read_health, silence_limit_s
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes, resolve_entry
 from edge_runtime.runtime.shm import unlink_instance
 from edge_runtime.systemd import SystemdNotifier
@@ -137,8 +137,8 @@ class Supervisor:
             record = records.get(child.spec.name)
             mine = record is not None and record.get("pid") == child.process.pid
             child.beating = child.beating or mine
-            if mine and record["age_s"] > timeouts.heartbeat_timeout_s:
-                reason = f"missed heartbeat: no health record for {record['age_s']:.1f} s"
+            if mine and record["age_s"] > silence_limit_s(record, timeouts):
+                reason = f"missed heartbeat: no health record for {record['age_s']:.1f} s (state {record.get('state')})"
             elif not child.beating and now - child.started_at > timeouts.startup_timeout_s:
                 reason = f"missed heartbeat: none within {timeouts.startup_timeout_s:g} s of start"
             else:
@@ -259,7 +259,7 @@ class Supervisor:
         pipeline); STATUS= a one-line summary for `systemctl status`."""
         critical = [c for c in self.children.values() if c.spec.critical]
         names = {c.spec.name for c in critical} | {OUTPUT[0]}
-        records = read_health(self.instance, sorted(names), self.config.supervisor.heartbeat_timeout_s)
+        records = read_health(self.instance, sorted(names), self.config.supervisor)
         output = records.get(OUTPUT[0]) or {}
         producing = output.get("rates_hz", {}).get(OUTPUT[1], 0) > 0
         problems = [c.spec.name for c in critical
