@@ -22,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -33,11 +34,6 @@ from training.engine.config import PRECISIONS, ConfigError, load_config  # noqa:
 from training.engine.trainer import Trainer  # noqa: E402
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-
-
-def percentile(samples: list[float], fraction: float) -> float:
-    ordered = sorted(samples)
-    return ordered[min(len(ordered) - 1, round(fraction * (len(ordered) - 1)))]
 
 
 def parse_precisions(text: str) -> list[str]:
@@ -121,7 +117,7 @@ def main() -> int:
                     {
                         "precision": name,
                         "median_s": round(medians[name], 3),
-                        "p90_s": round(percentile(timings_s[name], 0.9), 3),
+                        "p90_s": round(float(np.percentile(timings_s[name], 90)), 3),
                         "ratio_to_first": round(medians[name] / reference, 3),
                         "last_total_loss": round(losses[name], 4),
                     }
