@@ -28,8 +28,8 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from edge_runtime.synth.cli import write_frames  # noqa: E402
 from edge_runtime.synth.world import SynthConfig, SyntheticWorld  # noqa: E402
-from edge_runtime.waterscenes.writer import WaterScenesWriter  # noqa: E402
 from training.engine.config import PRECISIONS, ConfigError, load_config  # noqa: E402
 from training.engine.trainer import Trainer  # noqa: E402
 
@@ -42,13 +42,6 @@ def parse_precisions(text: str) -> list[str]:
     if not names or unknown:
         raise argparse.ArgumentTypeError(f"choose from {', '.join(PRECISIONS)}, comma-separated; got {text!r}")
     return names
-
-
-def write_synthetic(root: Path, frames: int, seed: int) -> None:
-    world = SyntheticWorld(SynthConfig(width=640, height=360, seed=seed))
-    with WaterScenesWriter(root) as writer:
-        for index in tqdm(range(frames), desc="synth", unit="frame", file=sys.stderr, leave=False):
-            writer.write(world.frame(index), split="train")
 
 
 def cpu_flags() -> list[str]:
@@ -79,7 +72,7 @@ def main() -> int:
         data = args.data
         if data is None:
             data = Path(scratch) / "data"
-            write_synthetic(data, args.frames, seed=0)
+            write_frames(SyntheticWorld(SynthConfig(width=640, height=360, seed=0)), data, ["train"] * args.frames)
         try:
             trainers = {
                 name: Trainer(config.replace("train", precision=name), data, Path(scratch) / f"run-{name}")

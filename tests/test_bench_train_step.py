@@ -21,7 +21,7 @@ def test_each_precision_takes_a_real_step_on_the_same_weights_and_batch() -> Non
     report = json.loads(result.stdout)
     rows = {row["precision"]: row for row in report["precisions"]}
     assert list(rows) == ["fp32", "bf16"]
-    assert rows["fp32"]["ratio_to_first"] == 1.0
+    assert abs(rows["bf16"]["ratio_to_first"] - rows["bf16"]["median_s"] / rows["fp32"]["median_s"]) < 0.01
     assert all(row["median_s"] > 0 for row in rows.values())
     # the first step's loss is the loss of the initial weights: bf16 autocast must see the same
     # model and batch as fp32, so the two agree to bf16's rounding, not just both be finite

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from edge_runtime.synth.conditions import ALIASES, AXES, parse_condition_names
 from edge_runtime.waterscenes.schema import DETECTION_CLASSES
+
+if TYPE_CHECKING:
+    from edge_runtime.synth.world import SyntheticWorld
 
 SPLITS = ("train", "val", "test")
 
@@ -100,9 +105,23 @@ examples:
     parser.set_defaults(handler=run)
 
 
+def write_frames(world: SyntheticWorld, root: Path, splits: Sequence[str]) -> dict[str, int]:
+    """Frames 0..len(splits)-1 of ``world`` into a WaterScenes root, frame i in ``splits[i]``;
+    returns the number of boxes per detection class."""
+    from edge_runtime.waterscenes.writer import WaterScenesWriter
+
+    counts = dict.fromkeys(DETECTION_CLASSES, 0)
+    with WaterScenesWriter(root) as writer:
+        for index in tqdm(range(len(splits)), desc="synth", unit="frame", file=sys.stderr):
+            sample = world.frame(index)
+            writer.write(sample, split=splits[index])
+            for c in sample.boxes.classes:
+                counts[DETECTION_CLASSES[c]] += 1
+    return counts
+
+
 def run(args: argparse.Namespace) -> int:
     from edge_runtime.synth.world import SynthConfig, SyntheticWorld
-    from edge_runtime.waterscenes.writer import WaterScenesWriter
 
     root: Path = args.out
     if args.frames <= 0:
@@ -118,13 +137,7 @@ def run(args: argparse.Namespace) -> int:
     width, height = args.size
     world = SyntheticWorld(SynthConfig(width=width, height=height, seed=args.seed, conditions=args.conditions))
     splits = assign_splits(args.frames, args.split, args.seed)
-    counts = dict.fromkeys(DETECTION_CLASSES, 0)
-    with WaterScenesWriter(root) as writer:
-        for index in tqdm(range(args.frames), desc="synth", unit="frame", file=sys.stderr):
-            sample = world.frame(index)
-            writer.write(sample, split=splits[index])
-            for c in sample.boxes.classes:
-                counts[DETECTION_CLASSES[c]] += 1
+    counts = write_frames(world, root, splits)
     per_split = ", ".join(f"{name} {splits.count(name)}" for name in SPLITS)
     print(f"wrote {args.frames} frames ({per_split}) of {width}x{height} to {root}")
     print("boxes: " + ", ".join(f"{name} {n}" for name, n in counts.items()))
