@@ -79,6 +79,38 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     summary.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     summary.set_defaults(handler=run)
 
+    blocks = commands.add_parser(
+        "blocks",
+        help="how much each clustering block of a checkpoint changes its input",
+        description=(
+            "Run a checkpoint on frames of a dataset split and print, for every Contextual Clustering\n"
+            "block, its residual share ||block(x) - x|| / ||x|| and its mean layer scales |ls|.\n"
+            "Layer scales start at the model's layer_scale (1e-5 as released). A share far below 1 %\n"
+            "means the block passes its input on almost unchanged: it costs compute and adds little.\n"
+            "The bundled demo run's blocks sit at a median 0.085 % (docs/results.md, 'Layer scale')."
+        ),
+        epilog=(
+            "examples:\n"
+            "  usv-train model blocks --weights runs/synthetic-demo/best.pt --data data/synth2k\n"
+            "  usv-train model blocks --weights runs/a/best.pt --weights runs/b/best.pt --data data/synth2k \\\n"
+            "      --plot blocks.png\n"
+            "  usv-train model blocks --weights best.pt --data data/synth2k --split train --frames 16 --json"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    blocks.add_argument(
+        "--weights", required=True, action="append", metavar="CKPT",
+        help="a checkpoint (EMA weights when it has them); repeat to compare runs side by side",
+    )
+    blocks.add_argument("--data", required=True, metavar="ROOT", help="a WaterScenes dataset root")
+    blocks.add_argument("--split", default="val", help="the split whose frames are used (default: %(default)s)")
+    blocks.add_argument(
+        "--frames", type=int, default=8, metavar="N", help="frames, evenly spaced over the split (default: %(default)s)"
+    )
+    blocks.add_argument("--plot", metavar="FILE.png", help="also draw the shares, one bar colour per checkpoint")
+    blocks.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    blocks.set_defaults(handler=run_blocks)
+
 
 def run(args: argparse.Namespace) -> int:
     from training.model.asy_vrnet import build_model
@@ -105,4 +137,59 @@ def run(args: argparse.Namespace) -> int:
     for part, cost in result.parts.items():
         print(f"{part:<10} {cost.parameters / 1e6:>11.3f} {cost.flops / 1e9:>8.3f}")
     print(f"{'total':<10} {result.parameters / 1e6:>11.3f} {result.flops / 1e9:>8.3f}")
+    return 0
+
+
+def run_blocks(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from training.data import WaterScenesDataset, collate, normalize_images
+    from training.engine.checkpoint import CheckpointError, load_for_inference
+    from training.model.activity import plot_shares, residual_shares
+
+    if args.frames < 1:
+        print(f"usv-train model blocks: --frames {args.frames}: give at least 1", file=sys.stderr)
+        return 2
+    runs, starts = {}, {}
+    for weights in args.weights:
+        try:
+            model, info = load_for_inference(weights)
+            frames = WaterScenesDataset(args.data, args.split, info.input_size, info.radar_frames, info.revp)
+        except (CheckpointError, OSError, ValueError) as error:
+            print(f"usv-train model blocks: {error}", file=sys.stderr)
+            return 2
+        picks = np.unique(np.linspace(0, len(frames) - 1, min(args.frames, len(frames))).round().astype(int))
+        batch = collate([frames[int(index)] for index in picks])
+        runs[weights] = residual_shares(model, normalize_images(batch.images), batch.radar)
+        starts[weights] = model.config.layer_scale
+    if len({tuple(block.name for block in blocks) for blocks in runs.values()}) > 1:
+        print("usv-train model blocks: the checkpoints have different blocks; compare models of one size",
+              file=sys.stderr)
+        return 2
+    if args.plot:
+        print(f"wrote {plot_shares(runs, args.plot)}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"split": args.split, "frames": len(picks), "runs": [
+            {"weights": weights, "initial_layer_scale": starts[weights], "blocks": [
+                {"name": block.name, "share": block.share, "layer_scales": list(block.layer_scales)}
+                for block in blocks
+            ]} for weights, blocks in runs.items()
+        ]}, indent=2))
+        return 0
+    print(f"{len(picks)} {args.split} frame(s); share = ||block(x) - x|| / ||x||, |ls| = mean layer scale")
+    for number, weights in enumerate(runs, 1):
+        print(f"  run {number}: {weights} (layer scales started at {starts[weights]:g})")
+    names = [block.name for block in next(iter(runs.values()))]
+    width = max(len(name) for name in names)
+    columns = "".join(f" {f'share {n}':>9} {f'|ls| {n}':>9}" for n in range(1, len(runs) + 1))
+    print(f"{'block':<{width}}{columns}")
+    for row, name in enumerate(names):
+        cells = "".join(
+            f" {blocks[row].share:>9.2e} {np.mean(blocks[row].layer_scales):>9.2e}" for blocks in runs.values()
+        )
+        print(f"{name:<{width}}{cells}")
+    for number, blocks in enumerate(runs.values(), 1):
+        shares = np.array([block.share for block in blocks])
+        print(f"run {number}: median share {np.median(shares):.2e}; {int((shares < 0.01).sum())} of "
+              f"{len(shares)} blocks change their input by less than 1 %")
     return 0
