@@ -67,7 +67,7 @@ def plot_shares(runs: dict[str, list[BlockActivity]], path: str | Path) -> Path:
     from matplotlib.figure import Figure
 
     names = [block.name for block in next(iter(runs.values()))]
-    figure = Figure(figsize=(9, 0.28 * len(names) * max(1, len(runs)) / 1.6 + 1.5), layout="constrained")
+    figure = Figure(figsize=(9, 0.28 * len(names) * len(runs) / 1.6 + 1.5), layout="constrained")
     axis = figure.add_subplot()
     height = 0.8 / len(runs)
     for offset, (label, blocks) in enumerate(runs.items()):
