@@ -8,6 +8,7 @@ frames for the end-to-end command.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -95,7 +96,7 @@ def test_bundled_configs_hold_the_paper_recipe() -> None:
     paper = load_config("paper")
     assert paper.model.name == "asy-vrnet-nano" and paper.data.input_size == (320, 320)
     assert (paper.train.epochs, paper.train.batch) == (100, 16)
-    assert paper.optim.momentum == 0.937 and paper.optim.nesterov and paper.optim.weight_decay == 5e-4
+    assert paper.optim.name == "sgd" and paper.optim.momentum == 0.937 and paper.optim.nesterov and paper.optim.weight_decay == 5e-4
     assert math.isclose(paper.optim.lr * paper.optim.min_lr_ratio, 1e-4) and paper.optim.warmup_epochs == 3
     assert (paper.ema.decay, paper.ema.tau) == (0.9999, 2000) and paper.loss.weighting == "uncertainty"
     small = load_config("cpu-small")
@@ -115,6 +116,9 @@ def test_config_errors_name_the_file_and_key(tmp_path: Path) -> None:
         load_config(path)
     path.write_text("[data.revp]\nrange_max = 100\n", encoding="utf-8")
     with pytest.raises(ConfigError, match="revp.*range_max"):
+        load_config(path)
+    path.write_text("[optim]\nname = 'adam'\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"\[optim\] name = 'adam'.*sgd, adamw"):
         load_config(path)
     path.write_text("[train\n", encoding="utf-8")
     with pytest.raises(ConfigError, match=r"typo\.toml: not valid TOML.*line 1"):
@@ -161,6 +165,32 @@ def test_weight_decay_only_on_weights_and_schedule_state_restores() -> None:
     other = WarmupCosineSchedule(build_optimizer(model, extra, config.optim, 16), 5, 50, 0.01)
     other.load_state_dict(schedule.state_dict())
     assert other.last_lr() == schedule.last_lr() == pytest.approx(0.0025 * warmup_cosine_factor(7, 5, 50, 0.01))
+
+
+def test_adamw_moves_small_gradient_parameters_by_the_lr() -> None:
+    """AdamW's step is about lr whatever the gradient's scale, SGD's is lr times it: the reason to
+    offer AdamW for short runs, where 1e-5 layer scales with tiny gradients stay asleep under SGD.
+    Under AdamW the loss weighting's log-variances get ten times the lr, to settle within a warm-up."""
+    config = load_config("paper")
+    steps = {}
+    for name in ("sgd", "adamw"):
+        block = torch.nn.Module()
+        block.layer_scale = torch.nn.Parameter(torch.full((4,), 1e-5))
+        log_vars = torch.nn.Parameter(torch.zeros(4))
+        optim = dataclasses.replace(config.optim, name=name, weight_decay=0.0)
+        optimizer = build_optimizer(block, [log_vars], optim, batch=64)
+        lrs = {group["name"]: group["initial_lr"] for group in optimizer.param_groups}
+        assert lrs == ({"no_decay": 0.01, "loss_weighting": 0.1} if name == "adamw" else {"no_decay": 0.01, "loss_weighting": 0.01})
+        for _ in range(10):
+            optimizer.zero_grad()
+            (1e-4 * block.layer_scale.sum() + log_vars.sum()).backward()  # 1e-4: a sleeping block's gradient
+            optimizer.step()
+        steps[name] = float((1e-5 - block.layer_scale.detach()).mean())
+        if name == "adamw":
+            assert isinstance(optimizer, torch.optim.AdamW) and optimizer.defaults["betas"] == (0.937, 0.999)
+            assert float(-log_vars.detach().mean()) == pytest.approx(10 * 0.1, rel=0.05)
+    assert steps["adamw"] == pytest.approx(10 * 0.01, rel=0.05)  # ten steps of lr
+    assert steps["sgd"] < 1e-3 * steps["adamw"]  # momentum included, SGD moved it 5e-5
 
 
 def test_ema_ramps_its_decay_and_averages() -> None:

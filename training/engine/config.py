@@ -27,6 +27,7 @@ PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
 RADAR_FRAME_CHOICES = (1, 3, 5)
 WEIGHTINGS = ("uncertainty", "manual", "gradnorm", "mgda")
+OPTIMIZERS = ("sgd", "adamw")
 HEADLINE_METRICS = ("map50_95", "map50", "ar50_95", "object_miou", "drivable_miou")
 
 
@@ -71,6 +72,7 @@ class TrainSection:
 
 @dataclass(frozen=True)
 class OptimSection:
+    name: str = "sgd"  # sgd (the paper's, nesterov) or adamw (betas (momentum, 0.999), decoupled decay)
     lr: float = 1e-2  # at lr_reference_batch; scaled linearly with the batch
     lr_reference_batch: int = 64
     min_lr_ratio: float = 0.01  # cosine ends at lr * min_lr_ratio (1e-4 for the paper)
@@ -231,6 +233,8 @@ def check(config: ExperimentConfig) -> None:
         problems.append(f"[train] best_metric = {list(train.best_metric)}: use names of {', '.join(HEADLINE_METRICS)}")
     if not optim.lr > 0 or optim.lr_reference_batch < 1 or not 0 < optim.min_lr_ratio <= 1:
         problems.append("[optim] lr must be > 0, lr_reference_batch >= 1 and 0 < min_lr_ratio <= 1")
+    if optim.name not in OPTIMIZERS:
+        problems.append(f"[optim] name = {optim.name!r}: choose one of {', '.join(OPTIMIZERS)}")
     if optim.warmup_epochs < 0 or not 0 <= optim.momentum < 1 or optim.weight_decay < 0:
         problems.append("[optim] warmup_epochs and weight_decay must be >= 0 and 0 <= momentum < 1")
     if not 0 < ema.decay < 1 or not ema.tau > 0:

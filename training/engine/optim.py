@@ -1,4 +1,10 @@
-"""SGD with the recipe's parameter groups, and the per-step cosine learning rate with linear warm-up.
+"""The optimiser with the recipe's parameter groups, and the per-step cosine learning rate with
+linear warm-up.
+
+SGD with nesterov momentum is the paper's. AdamW is the alternative for short schedules: it moves
+every parameter by about the learning rate whatever its gradient's scale, so the clustering blocks'
+layer scales, which start at 1e-5 and grow only by the size of their gradients under SGD, can switch
+on within a few thousand steps (docs/results.md).
 
 Weight decay pulls parameters towards 0. That is right for conv and linear kernels, but wrong for
 biases, norm scales, layer scales and the cluster blocks' similarity alpha / beta (it would shrink
@@ -16,31 +22,41 @@ from torch import nn
 
 from training.engine.config import OptimSection
 
+# AdamW moves a parameter by about lr a step, so at a network's lr (1e-3) the four log-variances of
+# the uncertainty weighting would need over a thousand steps to reach their balance (log of each
+# loss, up to ~1.6); SGD gets there in tens of steps. Ten times the lr lets them settle in one
+# warm-up epoch of a short run.
+ADAMW_WEIGHTING_LR_SCALE = 10.0
+
 
 def scaled_lr(optim: OptimSection, batch: int) -> float:
     """The recipe's linear scaling: lr at the reference batch, times batch / reference."""
     return optim.lr * batch / optim.lr_reference_batch
 
 
-def build_optimizer(model: nn.Module, extra: Iterable[nn.Parameter], optim: OptimSection, batch: int) -> torch.optim.SGD:
-    """SGD (nesterov) over three groups: decayed weights, undecayed others, undecayed ``extra``
-    (the loss weighting's parameters). Each group remembers its ``initial_lr`` for the schedule."""
+def build_optimizer(model: nn.Module, extra: Iterable[nn.Parameter], optim: OptimSection, batch: int) -> torch.optim.Optimizer:
+    """SGD (nesterov) or AdamW over three groups: decayed weights, undecayed others, undecayed
+    ``extra`` (the loss weighting's parameters; under AdamW at ``ADAMW_WEIGHTING_LR_SCALE`` times
+    the lr). Each group remembers its ``initial_lr`` for the schedule."""
     decay, no_decay = [], []
     for parameter in model.parameters():
         if parameter.requires_grad:
             (decay if parameter.ndim >= 2 else no_decay).append(parameter)
     weighting = [p for p in extra if p.requires_grad]
     lr = scaled_lr(optim, batch)
+    weighting_lr = lr * ADAMW_WEIGHTING_LR_SCALE if optim.name == "adamw" else lr
     groups = [
         {"params": decay, "weight_decay": optim.weight_decay, "name": "weights"},
         {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"},
-        {"params": weighting, "weight_decay": 0.0, "name": "loss_weighting"},
+        {"params": weighting, "lr": weighting_lr, "weight_decay": 0.0, "name": "loss_weighting"},
     ]
-    optimizer = torch.optim.SGD(
-        [g for g in groups if g["params"]], lr=lr, momentum=optim.momentum, nesterov=optim.nesterov and optim.momentum > 0
-    )
+    groups = [g for g in groups if g["params"]]
+    if optim.name == "adamw":
+        optimizer: torch.optim.Optimizer = torch.optim.AdamW(groups, lr=lr, betas=(optim.momentum, 0.999))
+    else:
+        optimizer = torch.optim.SGD(groups, lr=lr, momentum=optim.momentum, nesterov=optim.nesterov and optim.momentum > 0)
     for group in optimizer.param_groups:
-        group["initial_lr"] = lr
+        group["initial_lr"] = group["lr"]
     return optimizer
 
 

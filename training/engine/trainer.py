@@ -2,8 +2,8 @@
 
 One optimiser step: normalise the uint8 images (``normalize_images``, the one normalisation),
 forward under autocast, the four sub-task losses {box, obj, cls, seg} in float32, the multi-task
-weighting into one total, backward through the GradScaler, gradient clipping, SGD step, the
-per-step learning rate, the EMA update.
+weighting into one total, backward through the GradScaler, gradient clipping, the optimiser step
+(SGD, or AdamW), the per-step learning rate, the EMA update.
 
 Exact resume. Everything a step depends on is in the checkpoint (weights, EMA, optimiser
 momentum, schedule step, scaler, loss weighting, RNG), and the data order and augmentation of an
