@@ -103,6 +103,16 @@ def load_plugin(name: str) -> None:
     _loaded_plugins.add(name)
 
 
+def plugin_hint(name: str) -> str:
+    """Why a plugin provider is missing: its package is not installed, or it is and its library
+    found no device it supports here (OpenVINO's plugin 1.8 discovers Intel hardware only, so on an
+    AMD CPU it registers and offers nothing; onnxruntime pull request 31981)."""
+    package_name, install = PLUGIN_PACKAGES[name]
+    if name in _loaded_plugins:
+        return f"{package_name} is installed but found no device it supports on this machine"
+    return f"to add it: {install}"
+
+
 def resolve_providers(requested: Sequence[ProviderSpec]) -> list[ProviderSpec]:
     """The requested providers this build has, in order, CPU last; a missing one is logged once."""
     if isinstance(requested, str):
@@ -117,11 +127,11 @@ def resolve_providers(requested: Sequence[ProviderSpec]) -> list[ProviderSpec]:
     usable = [s for s in specs if provider_name(s) in available]
     missing = [provider_name(s) for s in specs if provider_name(s) not in available]
     if missing:
-        hints = [PLUGIN_PACKAGES[name][1] for name in missing if name in PLUGIN_PACKAGES]
+        hints = [plugin_hint(name) for name in missing if name in PLUGIN_PACKAGES]
         log.warning(
             "execution provider(s) %s not available in this onnxruntime build (it has %s); using %s%s",
             ", ".join(missing), ", ".join(sorted(available)), ", ".join([provider_name(s) for s in usable] or [CPU]),
-            f" (to add it: {'; '.join(hints)})" if hints else "",
+            f" ({'; '.join(hints)})" if hints else "",
         )
     if CPU not in [provider_name(s) for s in usable]:
         usable.append(CPU)

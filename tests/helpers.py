@@ -17,9 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
+from edge_runtime.inference import OPENVINO, load_plugin
 from edge_runtime.drivers.records import CameraFrame, camera_record_bytes, encode_camera
 from edge_runtime.messages import Detection, DetectionsMsg, TimeStamp, encode_detections, encode_perception
 from edge_runtime.outputs.zenoh_session import zenoh_config
@@ -178,3 +180,21 @@ def running_publisher(model: Path) -> Iterator[tuple[RunningPublisher, Superviso
 def subscriber_session(port: int) -> zenoh.Session:
     """A peer that keeps trying to reach the publisher (which may still be starting)."""
     return zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"]))
+
+
+def openvino_device_types() -> set[str]:
+    """The device types the OpenVINO plugin offers on this machine, loaded as the runtime loads it;
+    skips the test where the plugin is not installed. Empty on AMD CPUs: the plugin discovers Intel
+    hardware only (edge_runtime.inference.plugin_hint)."""
+    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    import onnxruntime as ort
+
+    load_plugin(OPENVINO)
+    return {d.device.type.name for d in ort.get_ep_devices() if d.ep_name == OPENVINO}
+
+
+def require_openvino_cpu() -> None:
+    """Skip unless OpenVINO can run on this machine's CPU."""
+    if "CPU" not in openvino_device_types():
+        pytest.skip("the OpenVINO plugin offers no CPU device here (it takes Intel CPUs only); "
+                    "the fallback to onnxruntime's CPU provider is tested instead")

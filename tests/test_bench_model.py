@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from edge_runtime import cli as edge_cli
+from helpers import require_openvino_cpu
 
 STAGES = ("preprocess_ms", "inference_ms", "postprocess_ms", "total_ms")
 
@@ -50,7 +51,7 @@ def test_bench_model_table_without_torch(exported: Path, capsys: pytest.CaptureF
 
 
 def test_bench_model_compares_providers_side_by_side(exported: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    require_openvino_cpu()
     assert edge_cli.main(["bench", "model", "--model", str(exported), "--compare-provider", "openvino", "--runs", "2",
                           "--warmup", "0", "--no-torch", "--camera-size", "160x90", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["results"]

@@ -28,6 +28,7 @@ from edge_runtime.model_metadata import KEY_PREFIX, MetadataError, ModelMetadata
 from edge_runtime.preprocess.revp import RevpConfig
 from edge_runtime.synth.world import SynthConfig, SyntheticWorld
 from edge_runtime.waterscenes.schema import DETECTION_CLASSES, SEMANTIC_CLASSES
+from helpers import openvino_device_types, require_openvino_cpu
 
 MODEL = "asy-vrnet-nano"
 
@@ -59,7 +60,7 @@ def test_unknown_provider_is_a_clear_error(exported: Path) -> None:
 
 
 def test_openvino_plugin_runs_the_model_as_the_cpu_does(exported: Path, caplog: pytest.LogCaptureFixture) -> None:
-    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
+    require_openvino_cpu()
     with caplog.at_level(logging.WARNING, logger="edge_runtime.inference"):
         openvino = OnnxModel(exported, providers=["openvino"])
     assert not caplog.records, [r.getMessage() for r in caplog.records]
@@ -77,15 +78,17 @@ def test_openvino_plugin_runs_the_model_as_the_cpu_does(exported: Path, caplog: 
 def test_plugin_provider_without_its_device_or_package_falls_back_to_cpu(
     exported: Path, caplog: pytest.LogCaptureFixture, tmp_path: Path
 ) -> None:
-    pytest.importorskip("onnxruntime_ep_openvino", reason="no OpenVINO plugin (x86_64 only): pip install -e '.[openvino]'")
-    import onnxruntime as ort
-
-    present = {d.device.type.name for d in ort.get_ep_devices() if d.ep_name == "OpenVINOExecutionProvider"}
+    present = openvino_device_types()
     absent = next(kind for kind in ("NPU", "GPU", "FPGA") if kind not in present)
     with caplog.at_level(logging.WARNING, logger="edge_runtime.inference"):
         session, _ = create_session(exported, providers=[("openvino", {"device_type": absent.lower()})])
     assert session.get_providers() == [CPU]
-    assert len(caplog.records) == 1 and f"no {absent} device" in caplog.records[0].getMessage()
+    assert len(caplog.records) == 1
+    if present:  # the plugin runs here, but not on that device
+        assert f"no {absent} device" in caplog.records[0].getMessage()
+    else:  # installed, but it offers nothing on this machine (an AMD CPU): the warning says so
+        message = caplog.records[0].getMessage()
+        assert "OpenVINOExecutionProvider not available" in message and "installed but found no device" in message
     # A process where the plugin's package cannot be imported: CPU, and the warning says what to install.
     script = (
         "import sys, logging; sys.modules['onnxruntime_ep_openvino'] = None; logging.basicConfig()\n"
