@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from edge_runtime import messages
+from edge_runtime.interfaces import messages
 
 PUT, LIVELINESS, QUERYABLE = "put", "liveliness", "queryable"
 
@@ -22,7 +22,7 @@ class Topic:
     kind: str  # PUT (a stream), LIVELINESS (a token) or QUERYABLE (request/response)
     rate: str  # how often, and which config field sets it
     encoding: str  # the zenoh encoding sent with each sample ("" for a liveliness token)
-    schema: str  # the message class in edge_runtime.messages, or the payload format
+    schema: str  # the message class in edge_runtime.interfaces.messages, or the payload format
     decode: Callable[[bytes], Any] | None  # the typed decoder; None where the payload is opaque
     producer: str  # the process that serves it
     description: str

@@ -2,7 +2,7 @@
 detections, the grid's make-up, health), for a person at a terminal or a quick check over SSH.
 
 It is also the reference reader: everything it shows comes through the typed decoders of
-``edge_runtime.messages``, exactly as a dashboard would read it.
+``edge_runtime.interfaces.messages``, exactly as a dashboard would read it.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, TextIO
 import zenoh
 
 from edge_runtime import topics
-from edge_runtime.messages import DetectionsMsg, GridMsg, MessageError, StatusMsg, decode_info
+from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError, StatusMsg, decode_info
 from edge_runtime.outputs.zenoh_session import zenoh_config
 
 RATE_WINDOW_S = 2.0

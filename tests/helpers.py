@@ -22,8 +22,8 @@ import zenoh
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
 from edge_runtime.inference import OPENVINO, load_plugin
-from edge_runtime.drivers.records import CameraFrame, camera_record_bytes, encode_camera
-from edge_runtime.messages import Detection, DetectionsMsg, TimeStamp, encode_detections, encode_perception
+from edge_runtime.interfaces.records import CameraFrame, camera_record_bytes, encode_camera
+from edge_runtime.interfaces.messages import Detection, DetectionsMsg, TimeStamp, encode_detections, encode_perception
 from edge_runtime.outputs.zenoh_session import zenoh_config
 from edge_runtime.perception.grid import GridSpec
 from edge_runtime.perception.process import PERCEPTION_SLOTS, perception_slot_bytes

@@ -14,7 +14,7 @@ import pytest
 
 from edge_runtime.config import config_from_toml
 from edge_runtime.drivers import SourceError, build_source
-from edge_runtime.drivers.records import decode_camera, decode_radar
+from edge_runtime.interfaces.records import decode_camera, decode_radar
 from edge_runtime.runtime.health import read_health
 from edge_runtime.runtime.processes import ProcessSpec
 from edge_runtime.runtime.shm import LatestRing, ring_name

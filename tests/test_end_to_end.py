@@ -16,7 +16,7 @@ import pytest
 from helpers import free_port, new_instance, runtime_config, subscriber_session
 
 from edge_runtime.config import BUNDLED_MODEL
-from edge_runtime.messages import DetectionsMsg, decode_detections, decode_grid, decode_status
+from edge_runtime.interfaces.messages import DetectionsMsg, decode_detections, decode_grid, decode_status
 from edge_runtime.postprocess.nms import iou_one_to_many
 from edge_runtime.runtime.shm import unlink_instance
 from edge_runtime.runtime.supervisor import Supervisor

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_fusion import BOATS, CONFIG, GEOMETRY, W, H, boats_scene
 
-from edge_runtime.messages import FREE, OCCUPIED, UNKNOWN, TimeStamp, decode_grid, encode_grid
+from edge_runtime.interfaces.messages import FREE, OCCUPIED, UNKNOWN, TimeStamp, decode_grid, encode_grid
 from edge_runtime.perception.fusion import RadarScene, fuse
 from edge_runtime.perception.grid import GridLookup, GridSpec, mark_detections, mark_radar, unknown_cells
 from edge_runtime.preprocess.letterbox import letterbox_transform

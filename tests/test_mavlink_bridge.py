@@ -21,7 +21,7 @@ from edge_runtime.config import config_from_toml
 from edge_runtime.mavlink.geo import VesselPoseReader
 from edge_runtime.mavlink.link import mavlink, mavutil
 from edge_runtime.mavlink.sectors import SectorLayout
-from edge_runtime.messages import FREE, OCCUPIED, Detection, DetectionsMsg, GridMsg, TimeStamp, encode_perception
+from edge_runtime.interfaces.messages import FREE, OCCUPIED, Detection, DetectionsMsg, GridMsg, TimeStamp, encode_perception
 from edge_runtime.runtime.health import read_health
 from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
 from edge_runtime.runtime.stamps import Stamp

@@ -16,7 +16,7 @@ from edge_runtime.mavlink.geo import PoseRecord, body_to_latlon, georeference_de
 from edge_runtime.mavlink.link import mavlink, parse_link_url
 from edge_runtime.mavlink.signing import SigningKeyError, read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync
-from edge_runtime.messages import (
+from edge_runtime.interfaces.messages import (
     FREE, Detection, DetectionsMsg, GridMsg, PerceptionFrame, TimeStamp, VesselPose, decode_detections,
     encode_detections,
 )

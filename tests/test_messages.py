@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge_runtime import messages, topics
-from edge_runtime.messages import (
+from edge_runtime import topics
+from edge_runtime.interfaces import messages
+from edge_runtime.interfaces.messages import (
     FREE,
     GRID_HEADER,
     OCCUPIED,

@@ -24,7 +24,7 @@ from helpers import free_port, running_publisher, specs, subscriber_session, wai
 
 from edge_runtime import topics
 from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
-from edge_runtime.messages import (
+from edge_runtime.interfaces.messages import (
     DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
 )
 from edge_runtime.outputs.publisher import build_status

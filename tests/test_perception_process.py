@@ -11,10 +11,10 @@ import pytest
 from helpers import free_port, new_instance, runtime_config, specs, wait_until
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
-from edge_runtime.drivers.records import (
+from edge_runtime.interfaces.records import (
     CameraFrame, RadarFrame, camera_record_bytes, encode_camera, encode_radar, radar_record_bytes,
 )
-from edge_runtime.messages import OCCUPIED, decode_perception
+from edge_runtime.interfaces.messages import OCCUPIED, decode_perception
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.perception import process as perception_process
 from edge_runtime.perception.process import ModelMismatch, check_model

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edge_runtime.drivers.records import RadarFrame
+from edge_runtime.interfaces.records import RadarFrame
 from edge_runtime.perception.sync import radar_window, select_window
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.waterscenes.schema import RadarPoints

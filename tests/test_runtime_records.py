@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edge_runtime.drivers.records import (
+from edge_runtime.interfaces.records import (
     CameraFrame,
     RadarFrame,
     RecordError,

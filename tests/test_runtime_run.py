@@ -18,7 +18,7 @@ from helpers import free_port, subscriber_session
 from edge_runtime import config as config_module
 from edge_runtime.cli import main as usv_edge
 from edge_runtime.config import config_from_toml
-from edge_runtime.messages import decode_detections
+from edge_runtime.interfaces.messages import decode_detections
 from edge_runtime.runtime import preflight
 from edge_runtime.runtime.processes import ProcessSpec
 from edge_runtime.runtime.shm import SHM_DIR

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from edge_runtime.config import config_from_toml
-from edge_runtime.drivers.records import decode_camera
+from edge_runtime.interfaces.records import decode_camera
 from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.processes import PROCESSES, ProcessSpec, enabled_processes

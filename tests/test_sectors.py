@@ -11,7 +11,7 @@ import pytest
 from edge_runtime.mavlink.sectors import (
     MAX_SECTORS, UINT16_MAX, SectorLayout, SectorMapper, detection_positions, is_fresh,
 )
-from edge_runtime.messages import FREE, OCCUPIED, UNKNOWN, Detection, GridMsg, TimeStamp
+from edge_runtime.interfaces.messages import FREE, OCCUPIED, UNKNOWN, Detection, GridMsg, TimeStamp
 
 CELL = 0.5
 LAYOUT = SectorLayout(hfov_deg=90.0, yaw_deg=0.0, sectors=72, min_distance_m=0.0, max_distance_m=40.0)

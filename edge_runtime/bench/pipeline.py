@@ -90,7 +90,7 @@ class Arrivals:
         self.first = threading.Event()
 
     def on_sample(self, sample: Any) -> None:
-        from edge_runtime.messages import MessageError, decode_detections
+        from edge_runtime.interfaces.messages import MessageError, decode_detections
 
         arrived = time.monotonic_ns()
         try:

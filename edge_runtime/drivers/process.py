@@ -20,7 +20,7 @@ import numpy as np
 
 from edge_runtime.config import RuntimeConfig
 from edge_runtime.drivers import SourceError, build_source
-from edge_runtime.drivers.records import (
+from edge_runtime.interfaces.records import (
     MAX_RADAR_COLUMNS,
     CameraFrame,
     RadarFrame,

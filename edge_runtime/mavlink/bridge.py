@@ -30,7 +30,7 @@ from edge_runtime.mavlink.link import STREAM_KINDS, LinkUrl, link_fileno, mavlin
 from edge_runtime.mavlink.sectors import SectorLayout, SectorMapper, SectorReading, detection_positions, is_fresh
 from edge_runtime.mavlink.signing import read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync
-from edge_runtime.messages import MessageError, PerceptionFrame, decode_perception
+from edge_runtime.interfaces.messages import MessageError, PerceptionFrame, decode_perception
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.shm import LatestRing, ring_name

@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, fields
 
-from edge_runtime.messages import VesselPose
+from edge_runtime.interfaces.messages import VesselPose
 from edge_runtime.runtime.shm import LatestRing, ring_name
 
 EARTH_RADIUS_M = 6378137.0

@@ -26,7 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
-from edge_runtime.messages import Detection
+from edge_runtime.interfaces.messages import Detection
 
 MAX_SECTORS = 72  # OBSTACLE_DISTANCE carries exactly 72 distances
 UINT16_MAX = 65535  # "not observed"

@@ -27,9 +27,9 @@ import zenoh
 from edge_runtime import __version__
 from edge_runtime import topics
 from edge_runtime.config import RuntimeConfig, as_dict
-from edge_runtime.drivers.records import RecordError, decode_camera
+from edge_runtime.interfaces.records import RecordError, decode_camera
 from edge_runtime.mavlink.geo import VesselPoseReader, georeference_detections
-from edge_runtime.messages import (
+from edge_runtime.interfaces.messages import (
     ComponentStatus,
     DetectionsMsg,
     InfoMsg,

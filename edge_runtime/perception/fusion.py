@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge_runtime.messages import Detection
+from edge_runtime.interfaces.messages import Detection
 from edge_runtime.perception.geometry import CameraGeometry
 from edge_runtime.preprocess.projection import radar_pixels
 from edge_runtime.waterscenes.schema import RadarPoints

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from edge_runtime.messages import FREE, OCCUPIED, UNKNOWN, Detection, GridMsg, TimeStamp
+from edge_runtime.interfaces.messages import FREE, OCCUPIED, UNKNOWN, Detection, GridMsg, TimeStamp
 from edge_runtime.perception.fusion import RadarScene
 from edge_runtime.perception.geometry import CameraGeometry
 from edge_runtime.preprocess.letterbox import LetterboxTransform

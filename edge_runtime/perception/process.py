@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge_runtime.config import PerceptionConfig, RuntimeConfig
-from edge_runtime.drivers.records import CameraFrame, RadarFrame, RecordError, decode_camera, decode_radar
+from edge_runtime.interfaces.records import CameraFrame, RadarFrame, RecordError, decode_camera, decode_radar
 from edge_runtime.inference import OnnxModel
-from edge_runtime.messages import GRID_HEADER, DetectionsMsg, GridMsg, TimeStamp, encode_perception
+from edge_runtime.interfaces.messages import GRID_HEADER, DetectionsMsg, GridMsg, TimeStamp, encode_perception
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.perception.fusion import FusionConfig, RadarScene, fuse
 from edge_runtime.perception.freshness import CameraCadence

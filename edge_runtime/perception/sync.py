@@ -23,7 +23,7 @@ class _Stamp(Protocol):
 
 
 class StampedRadar(Protocol):
-    """What sync needs of a radar frame (drivers.records.RadarFrame is one)."""
+    """What sync needs of a radar frame (interfaces.records.RadarFrame is one)."""
 
     stamp: _Stamp
     points: RadarPoints
