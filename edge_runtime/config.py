@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import ipaddress
 import json
+import math
 import re
 import tomllib
 import typing
@@ -52,6 +54,12 @@ def between(low: float, high: float, word: str = "a number") -> Check:
     return Check(f"{word} from {low:g} to {high:g}", lambda v: low <= v <= high)
 
 
+def up_to(high: float, word: str = "a number") -> Check:
+    """Positive and at most ``high``: the upper bounds keep absurd values (a 28-hour staleness bound,
+    100,000 threads) from starting a runtime that then misbehaves."""
+    return Check(f"{word} > 0 and <= {high:g}", lambda v: 0 < v <= high)
+
+
 def one_of(*choices: str) -> Check:
     return Check("one of " + ", ".join(f'"{c}"' for c in choices), lambda v: v in choices)
 
@@ -60,9 +68,50 @@ def one_of_ints(*choices: int) -> Check:
     return Check("one of " + ", ".join(str(c) for c in choices), lambda v: v in choices)
 
 
+INET_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")  # zenoh locators of the form PROTOCOL/HOST:PORT
+HOST_NAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+def endpoint_ok(endpoint: str) -> bool:
+    """A zenoh endpoint: PROTOCOL/ADDRESS, and for the IP protocols HOST:PORT with a port from 1 to
+    65535 and a host that is an IPv4 address, a bracketed IPv6 address or a host name (what follows
+    ``?`` or ``#`` is zenoh's metadata and configuration, not checked here)."""
+    locator = re.split(r"[?#]", endpoint, maxsplit=1)[0]
+    protocol, slash, address = locator.partition("/")
+    if not slash or not address or not re.fullmatch(r"[a-z0-9-]+", protocol) or re.search(r"\s", address):
+        return False
+    if protocol not in INET_PROTOCOLS:
+        return True
+    host, colon, port = address.rpartition(":")
+    if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
+        return False
+    try:
+        if host.startswith("[") and host.endswith("]"):
+            ipaddress.IPv6Address(host[1:-1])
+        elif re.fullmatch(r"[0-9.]+", host):
+            ipaddress.IPv4Address(host)
+        else:
+            return HOST_NAME.fullmatch(host) is not None
+    except ValueError:
+        return False
+    return True
+
+
+def concrete_key(prefix: str) -> bool:
+    from edge_runtime.topics import check_prefix  # lazily: topics imports the message layer
+
+    try:
+        check_prefix(prefix)
+    except ValueError:
+        return False
+    return True
+
+
 NAME = Check("a name of letters, digits, '_' or '-'", lambda v: re.fullmatch(r"[A-Za-z0-9_-]+", v) is not None)
-ENDPOINTS = Check('a list of zenoh endpoints such as "tcp/127.0.0.1:7447"',
-                  lambda v: all(re.fullmatch(r"[a-z0-9]+/\S+", e) for e in v))
+ENDPOINTS = Check('a list of zenoh endpoints such as "tcp/127.0.0.1:7447" (PROTOCOL/HOST:PORT, port 1 to 65535, '
+                  'host an IP address, [IPv6] or a host name)', lambda v: all(endpoint_ok(e) for e in v))
+PREFIX = Check('"" (= usv/<vessel.name>/perception) or a key expression without wildcards, e.g. '
+               '"usv/vessel-1/perception"', lambda v: v == "" or concrete_key(v))
 PATH = Check("a file or folder path (relative paths start at the config file's folder)", lambda v: True)
 POSITIVE = above(0)
 COUNT = at_least(1, "an integer")
@@ -85,7 +134,7 @@ class ZenohConfig:
     connect: Annotated[tuple[str, ...], ENDPOINTS]
     multicast_scouting: bool
     shared_memory: bool  # zenoh's shared-memory transport to subscribers on this machine
-    prefix: str  # "" = usv/<vessel>/perception (filled in at load)
+    prefix: Annotated[str, PREFIX]  # "" = usv/<vessel>/perception (filled in at load)
 
 
 @dataclass(frozen=True)
@@ -94,8 +143,8 @@ class SimOptions:
 
     seed: Annotated[int, at_least(0, "an integer")]
     conditions: tuple[str, ...]  # names of edge_runtime.synth.conditions; [] = the natural mix
-    camera_hz: Positive
-    radar_hz: Positive
+    camera_hz: Annotated[float, up_to(240)]
+    radar_hz: Annotated[float, up_to(100)]
     scene: Annotated[int, at_least(0, "an integer")]
     scene_s: Positive  # one scene lasts this long, then the next scene starts
     max_objects: Annotated[int, between(0, 251, "an integer")]
@@ -124,8 +173,8 @@ class OpenCVOptions:
 @dataclass(frozen=True)
 class CameraConfig:
     driver: Annotated[str, one_of("sim", "replay", "opencv", "none")]
-    width: Annotated[int, at_least(16, "an integer")]  # frames are delivered at this size
-    height: Annotated[int, at_least(16, "an integer")]
+    width: Annotated[int, between(16, 8192, "an integer")]  # frames are delivered at this size
+    height: Annotated[int, between(16, 8192, "an integer")]
     hfov_deg: Annotated[float, between(1, 179)]
     height_m: Positive  # above the water
     pitch_deg: Annotated[float, between(-45, 45)]  # positive = looking down
@@ -163,7 +212,7 @@ class Ars548Options:
 @dataclass(frozen=True)
 class RadarConfig:
     driver: Annotated[str, one_of("sim", "replay", "radar_csv", "ti_mmwave", "ars548", "none")]
-    max_points: Annotated[int, COUNT]  # per frame; more are dropped and counted
+    max_points: Annotated[int, between(1, 100_000, "an integer")]  # per frame; more are dropped and counted
     radar_csv: RadarCsvOptions
     ti_mmwave: TiMmwaveOptions
     ars548: Ars548Options
@@ -173,8 +222,8 @@ class RadarConfig:
 class PerceptionConfig:
     model: PathText  # "" = the bundled model
     providers: tuple[str, ...]
-    threads: Annotated[int, COUNT]
-    radar_window_s: Positive
+    threads: Annotated[int, between(1, 64, "an integer")]
+    radar_window_s: Annotated[float, up_to(10)]
     conf_threshold: Annotated[float, between(0, 1)]
     iou_threshold: Annotated[float, between(0, 1)]
     # What the model must be; a model whose metadata differs is refused. Empty / 0 = take the model's.
@@ -193,9 +242,9 @@ class GridConfig:
 
 @dataclass(frozen=True)
 class OutputsConfig:
-    preview_hz: Annotated[float, at_least(0)]  # 0 = no preview
-    preview_width: Annotated[int, at_least(16, "an integer")]
-    status_hz: Positive
+    preview_hz: Annotated[float, between(0, 30)]  # 0 = no preview
+    preview_width: Annotated[int, between(16, 4096, "an integer")]
+    status_hz: Annotated[float, up_to(50)]
 
 
 @dataclass(frozen=True)
@@ -204,23 +253,23 @@ class MavlinkConfig:
     url: str
     source_system: Annotated[int, MAV_ID]
     source_component: Annotated[int, MAV_ID]
-    rate_hz: Positive
+    rate_hz: Annotated[float, up_to(50)]
     hfov_deg: Annotated[float, between(0, 360)]  # 0 = the camera's hfov_deg
-    yaw_deg: float
+    yaw_deg: Annotated[float, between(-360, 360)]
     sectors: Annotated[int, between(1, 72, "an integer")]
     min_distance_m: Annotated[float, at_least(0)]  # blind zone: nearer cells are neither obstacle nor unknown
     max_distance_m: Positive
-    stale_ms: Annotated[int, COUNT]
+    stale_ms: Annotated[int, between(1, 5000, "an integer")]
     signing_key_file: PathText
     obstacle_3d: bool
 
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    restart_backoff_s: Positive
-    max_backoff_s: Positive
-    heartbeat_timeout_s: Positive
-    startup_timeout_s: Positive  # silence allowed while a process says "starting" (model loading, compiling)
+    restart_backoff_s: Annotated[float, up_to(60)]
+    max_backoff_s: Annotated[float, up_to(600)]
+    heartbeat_timeout_s: Annotated[float, up_to(60)]
+    startup_timeout_s: Annotated[float, up_to(600)]  # silence allowed while a process says "starting" (model loading, compiling)
 
 
 @dataclass(frozen=True)
@@ -348,6 +397,8 @@ class _Builder:
         converted = _convert(kind, value)
         if converted is None:
             raise self.error(dotted, f"expected {expect}, got {_describe(value)}")
+        if isinstance(converted, float) and not math.isfinite(converted):  # nan passes every comparison
+            raise self.error(dotted, f"expected {expect} (finite: inf and nan are not allowed), got {value}")
         if check is not None and not check.valid(converted):
             raise self.error(dotted, f"expected {expect}, got {_describe(value)}")
         if check is PATH and converted and from_file and self.base_dir is not None:

@@ -46,8 +46,8 @@ def test_a_file_states_only_what_differs(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("text,message", [
-    ('[perception]\nthreads = "two"', 'vessel.toml: perception.threads: expected an integer >= 1, got "two"'),
-    ("[perception]\nthreads = 0", "vessel.toml: perception.threads: expected an integer >= 1, got 0"),
+    ('[perception]\nthreads = "two"', 'vessel.toml: perception.threads: expected an integer from 1 to 64, got "two"'),
+    ("[perception]\nthreads = 0", "vessel.toml: perception.threads: expected an integer from 1 to 64, got 0"),
     ("[perception]\nthread = 2", 'vessel.toml: perception.thread: unknown key; did you mean "threads"?'),
     ("[camera.sim]\nsed = 1", "vessel.toml: camera.sim.sed: unknown key"),
     ("[cameras]\ndriver = 'sim'", "vessel.toml: cameras: unknown key"),
@@ -64,6 +64,16 @@ def test_a_file_states_only_what_differs(tmp_path: Path) -> None:
     ("[supervisor]\nmax_backoff_s = 0.1", "vessel.toml: supervisor.max_backoff_s: must be >= "),
     ("[vessel]\nname = 'my boat'", "vessel.toml: vessel.name: expected a name of letters"),
     ("[perception\nthreads = 2", "vessel.toml: not valid TOML: "),
+    # values that used to start and then crash-loop, or start a runtime that misbehaves
+    ("[mavlink]\nyaw_deg = nan", "vessel.toml: mavlink.yaw_deg: expected a number from -360 to 360 (finite: inf and nan"),
+    ("[camera.replay]\nspeed = inf", "vessel.toml: camera.replay.speed: expected a number > 0 (finite: inf and nan"),
+    ("[zenoh]\nlisten = ['tcp/127.0.0.1:99999']", "vessel.toml: zenoh.listen: expected a list of zenoh endpoints"),
+    ("[zenoh]\nlisten = ['tcp/300.1.2.3:7447']", "vessel.toml: zenoh.listen: expected a list of zenoh endpoints"),
+    ("[zenoh]\nconnect = ['tcp/127.0.0.1']", "vessel.toml: zenoh.connect: expected a list of zenoh endpoints"),
+    ("[zenoh]\nprefix = 'usv/**'", "vessel.toml: zenoh.prefix: expected \"\" (= usv/<vessel.name>/perception) or a key"),
+    ("[mavlink]\nstale_ms = 100000000", "vessel.toml: mavlink.stale_ms: expected an integer from 1 to 5000, got 100000000"),
+    ("[perception]\nthreads = 100000", "vessel.toml: perception.threads: expected an integer from 1 to 64, got 100000"),
+    ("[supervisor]\nheartbeat_timeout_s = 1e9", "vessel.toml: supervisor.heartbeat_timeout_s: expected a number > 0 and <= 60"),
 ])
 def test_mistakes_name_the_file_and_the_field(tmp_path: Path, text: str, message: str) -> None:
     with pytest.raises(ConfigError) as error:
