@@ -121,8 +121,8 @@ def test_status_line_reports_rates_and_health() -> None:
         assert float(rates[1]) == pytest.approx(10, abs=0.5) and float(rates[2]) == pytest.approx(5, abs=0.3)
         assert line.endswith("drops 0 | restarts 0")
         os.kill(supervisor.processes()["sensors"]["pid"], signal.SIGKILL)
-        time.sleep(1.5)  # past the heartbeat timeout: a silent critical process makes the runtime "failed"
-        assert status_line(supervisor, 4).startswith("   4 s | failed (sensors: no heartbeat for")
+        # dead is failed at once, not after the heartbeat timeout
+        assert status_line(supervisor, 4).startswith("   4 s | failed (sensors: down (")
     finally:
         supervisor.stop()
 

@@ -44,7 +44,7 @@ from edge_runtime.interfaces.messages import (
 )
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.outputs.zenoh_session import open_session
-from edge_runtime.runtime.health import HealthReporter, read_health
+from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime.lifecycle import stop_requested
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes
 from edge_runtime.runtime.shm import DropCounter, LatestRing, ring_name
@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 POLL_S = 0.02
 PERCEPTION_STALE_S = 2.0  # no perception record for this long: status says so
+DOWN_CHECK_S = 0.1  # how often the supervisor's list of down processes is looked at between status messages
 JPEG_QUALITY = 80
 SOURCE_LETTER = {"radar": "r", "water_plane": "w", "none": "?"}
 
@@ -200,7 +201,8 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
     status_seq = 0
     status_period = 1.0 / config.outputs.status_hz
     preview_period = 1.0 / config.outputs.preview_hz if config.outputs.preview_hz > 0 else math.inf
-    next_status = next_preview = time.monotonic()
+    next_status = next_preview = next_down_check = time.monotonic()
+    published_down: frozenset[str] = frozenset()
     health.set_state("ok")
     while not stop_requested():
         health.beat()
@@ -232,17 +234,31 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
             if jpeg is not None:
                 outputs.put("preview", jpeg)
                 health.tick("preview")
+        supervisor = None
+        if now >= next_down_check:  # a process seen dead changes the verdict now, not at the next period
+            next_down_check = now + DOWN_CHECK_S
+            supervisor = read_health(instance, [SUPERVISOR], config.supervisor)[SUPERVISOR]
+            if down_processes(supervisor) != published_down:
+                next_status = now
         if now >= next_status:
             next_status = now + status_period
             records = read_health(instance, [s.name for s in specs], config.supervisor)
-            supervisor = read_health(instance, [SUPERVISOR], config.supervisor)[SUPERVISOR]
+            supervisor = supervisor or read_health(instance, [SUPERVISOR], config.supervisor)[SUPERVISOR]
+            published_down = down_processes(supervisor)
             if supervisor is not None:  # absent when a process runs on its own (tests, debugging)
+                records = with_process_table(records, supervisor.get("extra", {}).get("processes", {}))
                 records[SUPERVISOR] = supervisor
             age = None if latest_ns is None else (time.monotonic_ns() - latest_ns) / 1e9
             outputs.put("status", encode_status(build_status(status_seq, config.vessel.name, records, specs,
                                                              latest, age)))
             status_seq += 1
             health.tick("status")
+
+
+def down_processes(supervisor: dict | None) -> frozenset[str]:
+    """The processes the supervisor's record says are not running."""
+    processes = (supervisor or {}).get("extra", {}).get("processes", {})
+    return frozenset(name for name, process in processes.items() if not process.get("running"))
 
 
 def _attach(name: str) -> LatestRing | None:

@@ -218,6 +218,26 @@ def read_health(instance: str, names: Iterable[str], timeouts: SupervisorConfig 
     return result
 
 
+def with_process_table(records: dict[str, dict | None], processes: dict[str, dict]) -> dict[str, dict | None]:
+    """The records corrected by what the supervisor knows (its ``processes()`` table): a process it
+    saw die is ``failed`` from that moment (its last record, written while it was alive, says
+    nothing about now), and a record left by an earlier pid of a restarted process is not the new
+    process's word (``starting`` until the new pid reports)."""
+    corrected = dict(records)
+    for name, process in processes.items():
+        if name not in corrected:
+            continue
+        record = corrected[name]
+        if not process.get("running"):
+            why = process.get("last_exit") or "not running"
+            corrected[name] = {**(record or {}), "name": name, "state": "failed", "pid": None, "rates_hz": {},
+                               "reason": f"down ({why}); {process.get('restarts', 0)} restarts so far"}
+        elif record is not None and process.get("pid") is not None and record.get("pid") != process["pid"]:
+            corrected[name] = {**record, "state": "starting", "pid": process["pid"],
+                               "reason": f"restarted as pid {process['pid']}, no health record from it yet"}
+    return corrected
+
+
 def _decode(name: str, payload: bytes) -> dict | None:
     try:
         health = json.loads(payload)

@@ -22,6 +22,7 @@ from multiprocessing.process import BaseProcess
 
 from edge_runtime.config import RuntimeConfig
 from edge_runtime.runtime import lifecycle
+from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter, read_health, silence_limit_s
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes, resolve_entry
 from edge_runtime.runtime.shm import unlink_instance
@@ -68,10 +69,10 @@ class Child:
     """What the supervisor knows about one process of the table."""
 
     spec: ProcessSpec
+    backoff: Backoff  # restarts of this process (reset once it ran STABLE_AFTER_S)
     process: BaseProcess | None = None
     started_at: float = 0.0
     restarts: int = 0
-    failures: int = 0  # consecutive, for the back-off
     restart_at: float | None = None
     last_reason: str = ""
     beating: bool = False  # a health record of this very pid was seen
@@ -88,7 +89,10 @@ class Supervisor:
                  *, log_level: int | None = None) -> None:
         self.config = config
         self.instance = instance
-        self.children = {s.name: Child(s) for s in (enabled_processes(config) if specs is None else specs)}
+        timeouts = config.supervisor
+        self.children = {s.name: Child(s, Backoff(timeouts.restart_backoff_s, timeouts.max_backoff_s,
+                                                  stable_s=STABLE_AFTER_S))
+                         for s in (enabled_processes(config) if specs is None else specs)}
         self.log_level = logging.getLogger().getEffectiveLevel() if log_level is None else log_level
         self._context = multiprocessing.get_context("spawn")
         self._health: HealthReporter | None = None
@@ -111,6 +115,7 @@ class Supervisor:
         )
         process.start()
         child.process, child.started_at, child.restart_at, child.beating = process, time.monotonic(), None, False
+        child.backoff.succeeded(child.started_at)
         log.info("started %s (pid %d, %s)", spec.name, process.pid, spec.entry)
 
     def poll(self) -> None:
@@ -153,11 +158,7 @@ class Supervisor:
             child.process.join(0)
             child.process.close()
         child.process = None
-        if now - child.started_at >= STABLE_AFTER_S:
-            child.failures = 0
-        child.failures += 1
-        backoff = self.config.supervisor
-        delay = min(backoff.restart_backoff_s * 2 ** (child.failures - 1), backoff.max_backoff_s)
+        delay = child.backoff.failed(now)
         child.restart_at = now + delay
         child.last_reason = reason
         log.error("%s (pid %d) %s; restart %d in %.1f s", child.spec.name, pid, reason, child.restarts + 1, delay)
