@@ -5,16 +5,20 @@ lists the faults, what the runtime does and which test here shows it."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import shutil
 import signal
 import time
 from pathlib import Path
 
+import pytest
 from helpers import free_port, new_instance, runtime_config, specs, subscriber_session, wait_until
+from test_drivers_replay import SPEED, dataset, replay_config  # noqa: F401 - dataset is a fixture
 
 from edge_runtime.interfaces.messages import decode_status
 from edge_runtime.run import status_line
-from edge_runtime.runtime.health import HealthReporter
+from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.processes import ProcessSpec
 from edge_runtime.runtime.supervisor import Supervisor
@@ -37,6 +41,7 @@ def beats(config: object, instance: str, name: str) -> None:
 
 
 PERCEPTION = ProcessSpec("perception", f"{__name__}:beats", True, always)
+SENSORS = ProcessSpec("sensors", "edge_runtime.drivers.process:main", True, always)
 
 
 def test_a_dead_critical_process_fails_health_at_once_not_after_its_heartbeat_timeout() -> None:
@@ -72,5 +77,76 @@ def test_a_dead_critical_process_fails_health_at_once_not_after_its_heartbeat_ti
                                "a status saying failed")
             assert after.components["perception"].state == "failed"
             assert any("perception: failed (down (killed by signal SIGKILL)" in r for r in after.degraded), after.degraded
+    finally:
+        supervisor.stop()
+
+
+def watch_sensors(supervisor: Supervisor, until, timeout_s: float, what: str) -> list[dict]:
+    """Poll the supervisor and collect every distinct health record of the driver until ``until(records)``."""
+    records: list[dict] = []
+
+    def seen() -> bool:
+        supervisor.poll()
+        record = read_health(supervisor.instance, ["sensors"])["sensors"]
+        if record is not None and (not records or record["alive_mono_ns"] != records[-1]["alive_mono_ns"]):
+            records.append(record)
+        return bool(until(records))
+
+    wait_until(seen, timeout_s, what, step_s=0.02)
+    return records
+
+
+def replay_copy(dataset: Path, tmp_path: Path) -> Path:
+    root = tmp_path / "ws"
+    shutil.copytree(dataset, root)
+    first = sorted((root / "image").iterdir())[0]
+    first.write_bytes(b"\xff\xd8 not a jpeg")  # counted as bad_images once per pass
+    return root
+
+
+def test_a_replay_folder_that_disappears_backs_off_degraded_without_a_log_flood(
+        dataset: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    root = replay_copy(dataset, tmp_path)
+    config = replay_config(root, speed=SPEED, loop=True)
+    supervisor = Supervisor(config, new_instance(), [SENSORS])
+    supervisor.start()
+    try:
+        watch_sensors(supervisor, lambda r: r and r[-1]["counters"].get("camera_frames", 0) >= 3, 60, "frames")
+        capfd.readouterr()
+        shutil.rmtree(root)
+        records = watch_sensors(supervisor, lambda r: r[-1]["counters"].get("reconnects", 0) >= 3, 20,
+                                "three reopen attempts")
+        log = capfd.readouterr().err
+        assert any("the folder disappeared while it played" in r["reason"] for r in records), records[-1]["reason"]
+        assert "no such folder" in records[-1]["reason"]  # then each reopen says why it failed
+        assert {r["state"] for r in records[1:]} == {"degraded"}, [(r["state"], r["reason"]) for r in records]
+        assert supervisor.processes()["sensors"]["restarts"] == 0  # it backed off instead of getting stuck
+        assert log.count("\n") < 40, log[-3000:]  # thousands a second before
+    finally:
+        supervisor.stop()
+
+
+def test_driver_back_off_resets_after_a_good_period_and_counters_add_up_over_reopens(
+        dataset: Path, tmp_path: Path) -> None:
+    root = replay_copy(dataset, tmp_path)
+    away = root.with_name("ws-away")
+    config = replay_config(root, speed=SPEED, loop=True)
+    config = dataclasses.replace(config, supervisor=dataclasses.replace(
+        config.supervisor, restart_backoff_s=0.3, max_backoff_s=1.2))
+    supervisor = Supervisor(config, new_instance(), [SENSORS])
+    supervisor.start()
+    try:
+        counted = lambda r: r and r[-1]["counters"].get("bad_images", 0) >= 2
+        before = watch_sensors(supervisor, counted, 60, "two passes over the bad image")[-1]["counters"]
+        root.rename(away)  # lost until the back-off reached its cap
+        watch_sensors(supervisor, lambda r: "reopening in 1.2 s" in r[-1]["reason"], 20, "the back-off at its cap")
+        away.rename(root)
+        back = watch_sensors(supervisor, lambda r: r[-1]["state"] == "ok", 20, "data again")[-1]["counters"]
+        assert back["bad_images"] >= before["bad_images"]  # totals, not the new source's own count
+        time.sleep(1.5)  # longer than the longest wait: a good period
+        root.rename(away)
+        lost = watch_sensors(supervisor, lambda r: "reopening" in r[-1]["reason"], 20, "the next loss")[-1]
+        assert "reopening in 0.3 s" in lost["reason"], lost["reason"]  # not the 1.2 s of before
+        assert lost["counters"]["bad_images"] >= back["bad_images"] and lost["counters"]["reconnects"] >= 3
     finally:
         supervisor.stop()

@@ -29,8 +29,10 @@ from edge_runtime.interfaces.records import (
     encode_radar,
     radar_record_bytes,
 )
+from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.runtime.shm import LatestRing, ring_name
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.waterscenes import formats
@@ -42,6 +44,7 @@ READ_TIMEOUT_S = 0.1
 NO_DATA_S = 2.0  # open but silent this long: degraded (the source itself decides when it is lost)
 
 log = logging.getLogger(__name__)
+per_frame_log = RateLimitedLog(log)
 
 
 class StreamWriter:
@@ -89,7 +92,7 @@ class StreamWriter:
 
     def _bad(self, why: str) -> None:
         self.health.count("bad_frames")
-        log.warning("%s: bad frame skipped: %s", self.name, why)
+        per_frame_log.warning("%s: bad frame skipped: %s", self.name, why)
 
     def _camera_payload(self, stamp: Stamp, image: object, source: str, calib: Calibration | None) -> bytes | None:
         if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
@@ -129,7 +132,9 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
     section = config.radar if name == "radar" else config.camera
     health = HealthReporter(instance, name)
     writer = StreamWriter(config, instance, name, health)
-    delay = config.supervisor.restart_backoff_s
+    timing = config.supervisor  # a source that delivered for the longest wait is stable: its next loss retries fast
+    backoff = Backoff(timing.restart_backoff_s, timing.max_backoff_s, stable_s=timing.max_backoff_s)
+    earlier: dict[str, int] = {}  # counters of the sources before this one: status totals survive a reopen
     try:
         while not stop_requested():
             source = build_source(section)
@@ -137,28 +142,32 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
                 source.open()
                 log.info("%s: %s source open", name, section.driver)
                 writer.last_data = time.monotonic()
-                _pump(source, writer, health, section.driver)
-                delay = config.supervisor.restart_backoff_s
+                _pump(source, writer, health, section.driver, backoff, earlier)
             except SourceError as error:
                 health.count("reconnects")
+                delay = backoff.failed()
                 health.set_state("degraded", f"{section.driver}: {error.reason}; reopening in {delay:.1f} s")
+                _sleep_beating(health, delay)
             finally:
                 source.close()
-            _sleep_beating(health, delay)
-            delay = min(delay * 2, config.supervisor.max_backoff_s)
+                for counter, value in source.counters.items():
+                    earlier[counter] = earlier.get(counter, 0) + value
     finally:
         writer.close()
         health.close()
 
 
-def _pump(source: object, writer: StreamWriter, health: HealthReporter, driver: str) -> None:
-    """Read until stopped (returns) or the source is lost (raises SourceError)."""
+def _pump(source: object, writer: StreamWriter, health: HealthReporter, driver: str, backoff: Backoff,
+          earlier: dict[str, int]) -> None:
+    """Read until stopped (returns) or the source is lost (raises SourceError); the back-off's good
+    period starts with the first reading."""
     label = f"{driver}:{getattr(source, 'name', driver)}"
     while not stop_requested():
         for reading in source.read(READ_TIMEOUT_S):
+            backoff.succeeded()
             writer.write(reading, label, getattr(source, "calibration", None))
         for counter, value in source.counters.items():
-            health.counters[counter] = value
+            health.counters[counter] = earlier.get(counter, 0) + value
         silent_s = time.monotonic() - writer.last_data
         finished = getattr(source, "finished", False)
         if finished:

@@ -8,7 +8,9 @@ than ``max_gap_s`` (recordings jump between sessions) are shortened. A frame is 
 previous one waits for its due time. A corrupt image, radar CSV or calibration is counted
 (``bad_images``, ``bad_radar``, ``bad_calib``), logged with the file and what is wrong, and
 skipped; the rest of the frame still plays. A missing folder is a ``SourceError`` (reopened with
-back-off, the driver reports it), an exhausted recording without ``loop`` sets ``finished``.
+back-off, the driver reports it), and so is a folder that disappears while it plays or a whole pass
+of the recording without one readable frame: without that the driver would spin through unreadable
+frames as fast as it can. An exhausted recording without ``loop`` sets ``finished``.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 
 from edge_runtime.config import CameraConfig
 from edge_runtime.drivers.base import SensorReading, SourceError, wait_until_due
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.waterscenes import formats
 from edge_runtime.waterscenes.formats import FormatError
 from edge_runtime.waterscenes.reader import WaterScenes
@@ -31,6 +34,7 @@ from edge_runtime.waterscenes.schema import Calibration, RadarPoints
 UNTIMED_STEP_S = 0.1  # a frame with no recorded time (or the first again, looping) plays this long after the last
 
 log = logging.getLogger(__name__)
+per_frame_log = RateLimitedLog(log)
 
 
 @dataclass
@@ -149,11 +153,17 @@ class ReplaySource:
 
     def _bad(self, counter: str, error: FormatError) -> None:
         self.counters[counter] += 1
-        log.warning("replay: skipped %s", error)
+        per_frame_log.warning("replay: skipped %s", error)
 
     def _refill(self) -> bool:
-        """Queue the next frame's events; False at the end of a recording that does not loop."""
+        """Queue the next frame's events; False at the end of a recording that does not loop.
+        Raises ``SourceError`` when the folder is gone or a whole pass found nothing readable."""
+        empty = 0  # frames in a row that gave no event
         while not self._queue:
+            if empty >= len(self._ids):
+                if not self.root.is_dir():
+                    raise SourceError(f"{self.root}: the folder disappeared while it played")
+                raise SourceError(f"{self.root}: none of its {len(self._ids)} frames is readable")
             if self._index == len(self._ids):
                 if not self.options.loop:
                     self.finished = True
@@ -164,6 +174,7 @@ class ReplaySource:
             frame_id = self._ids[self._index]
             self._index += 1
             self._queue.extend(self._load_frame(frame_id))
+            empty = 0 if self._queue else empty + 1
         return True
 
     def read(self, timeout_s: float) -> list[SensorReading]:
