@@ -14,6 +14,7 @@ from edge_runtime.drivers.base import wait_until_due
 from edge_runtime.drivers.camera import OpenCvCamera
 from edge_runtime.drivers.radar_csv import RadarCsvReplay
 from edge_runtime.drivers.sim import LATE_TOLERANCE_NS, world_for
+from edge_runtime.synth.world import START_TIME
 from edge_runtime.waterscenes.schema import RadarPoints
 
 SECTIONS = {
@@ -61,41 +62,66 @@ def test_unknown_driver_is_refused() -> None:
         build_source(section)
 
 
-def test_sim_source_is_paced_by_the_world_clock() -> None:
-    config = config_from_toml('[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\n')
-    source = build_source(config.camera)
-    assert np.array_equal(source.calibration.P, world_for(config.camera).calib.P)  # what perception must use
+def _read_sim(text: str, seconds: float) -> tuple[list, list, dict[str, int]]:
+    """Camera and radar readings of a sim source over ``seconds`` of reading, and its counters."""
+    source = build_source(config_from_toml(text).camera)
     source.open()
     readings = []
-    deadline = time.monotonic() + 60
-    while sum(r.kind == "camera" for r in readings) < 10 and time.monotonic() < deadline:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
         readings += source.read(0.05)
     source.close()
-    camera = [r for r in readings if r.kind == "camera"]
-    radar = [r for r in readings if r.kind == "radar"]
-    assert len(camera) == 10 and 4 <= len(radar) <= 6  # radar at half the camera rate, interleaved
-    assert all(r.data.shape == (54, 96, 3) for r in camera) and all(isinstance(r.data, RadarPoints) for r in radar)
-    gaps = np.diff([r.capture_mono_ns for r in camera]) / 1e9
-    assert np.all(gaps >= 0.0495), gaps  # never faster than the world's clock
-    if source.counters["late_resyncs"] == 0:  # rendering kept up (an unloaded machine): exactly its clock
-        assert np.allclose(gaps, 0.05, atol=0.001), gaps
     assert all(r.capture_mono_ns <= time.monotonic_ns() for r in readings)  # never stamped in the future
+    return [r for r in readings if r.kind == "camera"], [r for r in readings if r.kind == "radar"], source.counters
 
 
-def test_sim_source_that_falls_behind_stamps_frames_when_they_are_ready() -> None:
-    """A reader slower than the world's clock (as rendering on a busy machine is) gets every event at
-    once, stamped when it became available, not at its long-past due time."""
-    config = config_from_toml('[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\n')
-    source = build_source(config.camera)
+def test_sim_source_is_paced_by_the_world_clock() -> None:
+    text = '[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\n'
+    config = config_from_toml(text)
+    assert np.array_equal(build_source(config.camera).calibration.P, world_for(config.camera).calib.P)
+    camera, radar, counters = _read_sim(text, 1.0)
+    assert 10 <= len(camera) <= 21 and 5 <= len(radar) <= 11  # the world runs in real time
+    assert all(r.data.shape == (54, 96, 3) for r in camera) and all(isinstance(r.data, RadarPoints) for r in radar)
+    for stream, period in ((camera, 0.05), (radar, 0.1)):
+        gaps = np.diff([r.capture_mono_ns for r in stream]) / 1e9
+        assert np.all(gaps >= period - LATE_TOLERANCE_NS / 1e9), gaps  # never faster than the world's clock
+        if counters["late_camera_frames"] + counters["late_radar_frames"] + counters["camera_ticks_skipped"] == 0:
+            assert np.allclose(gaps, period, atol=0.001), gaps  # kept up (an unloaded machine): exactly its clock
+
+
+def test_sim_radar_keeps_its_rate_while_the_camera_renders_slowly() -> None:
+    """The radar is a few hundred points: it must not wait for a camera image that takes longer
+    than a radar period to render (it did, and perception saw the radar lost on a busy machine)."""
+    camera, radar, counters = _read_sim(
+        '[camera]\nwidth = 1920\nheight = 1080\n[camera.sim]\ncamera_hz = 30.0\nradar_hz = 30.0\n', 3.0)
+    assert counters["camera_ticks_skipped"] > 0  # full HD takes longer than 33 ms to render
+    assert len(radar) > 2 * len(camera), (len(radar), len(camera))  # tied to the camera it was about one to one
+    assert np.median(np.diff([r.capture_mono_ns for r in radar])) / 1e9 < 2 / 30.0
+
+
+def test_sim_source_runs_scene_after_scene_without_a_gap() -> None:
+    camera, radar, counters = _read_sim(
+        '[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\nscene_s = 0.3\n', 1.2)
+    assert counters["scenes"] >= 3
+    scene_starts = {round((r.data["timestamp"][0] - START_TIME) / 3600) for r in radar}
+    assert len(scene_starts) >= 3  # each scene stamps its points from its own start
+    gaps = np.diff([r.capture_mono_ns for r in radar]) / 1e9
+    assert np.all(gaps >= 0.1 - LATE_TOLERANCE_NS / 1e9), gaps  # no frame twice, none early at a scene change
+
+
+def test_sim_source_read_slower_than_its_clock_stamps_frames_when_they_are_ready() -> None:
+    """A reader slower than the world's clock gets each radar frame stamped when it became
+    available, not at its long-past due time; camera frames it never took are counted as lost."""
+    source = build_source(config_from_toml(
+        '[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 20.0\nradar_hz = 10.0\n').camera)
     source.open()
-    staleness_ms, captures = [], []
+    staleness_ms = []
     for _ in range(8):
         readings = source.read(1.0)
         returned_ns = time.monotonic_ns()
-        staleness_ms += [(returned_ns - r.capture_mono_ns) / 1e6 for r in readings]
-        captures += [r.capture_mono_ns for r in readings]
-        time.sleep(0.08)  # 30 to 55 ms behind the next event, less than a radar period
+        staleness_ms += [(returned_ns - r.capture_mono_ns) / 1e6 for r in readings if r.kind == "radar"]
+        time.sleep(0.15)  # longer than a radar period: every radar frame is late
     source.close()
-    assert len(staleness_ms) == 8 and source.counters["late_resyncs"] >= 6
-    assert max(staleness_ms) <= LATE_TOLERANCE_NS / 1e6 + 20, staleness_ms  # was up to a radar period (100 ms)
-    assert np.all(np.diff(captures) > 0)  # still in order
+    assert len(staleness_ms) >= 4 and source.counters["late_radar_frames"] >= 4
+    assert max(staleness_ms) <= LATE_TOLERANCE_NS / 1e6 + 20, staleness_ms
+    assert source.counters["dropped_camera"] > 0

@@ -304,17 +304,18 @@ def test_sequence_other_rates_and_determinism() -> None:
     assert sum(k == "camera" for k, _, _ in first) == 10 and sum(k == "radar" for k, _, _ in first) == 5
 
 
-def test_sequence_without_labels_is_the_same_stream() -> None:
-    """The live sim driver's stream (labels=False): the same events, images and radar, no samples."""
+def test_live_scene_gives_the_sequence_frames_one_by_one() -> None:
+    """The live sim driver's frames (``live``): the sequence's images and radar frames, on demand."""
     labelled = list(world(seed=7).sequence(0.4))
-    live = list(world(seed=7).sequence(0.4, labels=False))
-    assert [(e.kind, e.timestamp, e.sequence) for e in live] == [(e.kind, e.timestamp, e.sequence) for e in labelled]
-    assert all(e.sample is None for e in live)
-    for a, b in zip(labelled, live):
-        if a.kind == "camera":
-            assert np.array_equal(a.image, b.image)
+    live = world(seed=7).live(0.4)
+    assert (live.camera_frames, live.radar_frames) == (12, 6)
+    for event in labelled:
+        if event.kind == "camera":
+            assert event.timestamp == live.t0 + live.camera_time(event.sequence)
+            assert np.array_equal(event.image, live.image(event.sequence))
         else:
-            assert np.array_equal(a.radar.data, b.radar.data)
+            assert event.timestamp == live.t0 + live.radar_time(event.sequence)
+            assert np.array_equal(event.radar.data, live.radar(event.sequence).data)
 
 
 def test_bad_configuration_is_explained() -> None:

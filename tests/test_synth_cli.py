@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -77,3 +80,26 @@ def test_split_assignment_is_exact_and_seeded() -> None:
     a = cli.assign_splits(20, (0.7, 0.2, 0.1), seed=1)
     assert (a.count("train"), a.count("val"), a.count("test")) == (14, 4, 2)
     assert a == cli.assign_splits(20, (0.7, 0.2, 0.1), seed=1) != cli.assign_splits(20, (0.7, 0.2, 0.1), seed=2)
+
+
+def test_generated_data_of_every_condition_checks_clean(tmp_path: Path) -> None:
+    """No warning of the check on our own data, whatever the conditions; frame 5 of seed 0 had a
+    rain return that ego-motion compensation put behind the camera, written with empty u, v."""
+    from edge_runtime.synth.world import SynthConfig, SyntheticWorld
+    from edge_runtime.waterscenes.writer import WaterScenesWriter
+
+    worlds = [(SyntheticWorld(SynthConfig(width=160, height=90, conditions=(name,))), range(2))
+              for name in CONDITION_NAMES]
+    worlds.append((SyntheticWorld(SynthConfig(width=160, height=90, seed=0)), range(4, 5)))
+    root = tmp_path / "every-condition"
+    with WaterScenesWriter(root) as writer:
+        for number, (world, indices) in enumerate(worlds, start=1):
+            for index in indices:
+                sample = world.frame(index)
+                sample.frame_id = f"{number:02d}{index:03d}"
+                writer.write(sample, "train")
+    result = subprocess.run([str(Path(sys.executable).parent / "usv-train"), "dataset", "check", str(root), "--json"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["problems"] == [] and report["usable_frames"] == 2 * len(CONDITION_NAMES) + 1

@@ -9,6 +9,10 @@ Conventions of the returned columns (RADAR_COLUMNS):
 - comp_velocity = the same radial speed with the ego motion removed (0 for anything fixed);
 - comp_height = height above the water surface (m);
 - u, v through ``edge_runtime.preprocess.projection``; label -1 / instance -1 for non-objects.
+
+Every point has a pixel, as in the real dataset, whose precomputed u, v may fall outside the
+image but are never empty: a point the camera cannot project (at or behind its image plane, e.g.
+a near return that ego-motion compensation moves behind the vessel) is not written.
 """
 
 from __future__ import annotations
@@ -189,9 +193,10 @@ def measure(scene: Scene, t: float, timestamp: float, rig: CameraRig, calib: Cal
     power = returns.power + rng.normal(0, spec.power_sigma_db, n)
     keep = ((r > 0.5) & (r < spec.max_range_m) & (np.abs(az) < spec.azimuth_fov_deg / 2)
             & (np.abs(el) < spec.elevation_fov_deg / 2) & (power > spec.noise_floor_db))
-    r, az, el, power = r[keep], az[keep], el[keep], power[keep]
     xyz = _cartesian(r, az, el)
     uv, _ = project_to_image(calib, xyz)
+    keep &= _has_pixel(uv)
+    r, az, el, power, xyz, uv = r[keep], az[keep], el[keep], power[keep], xyz[keep], uv[keep]
     return RadarPoints.from_columns(
         timestamp=np.full(len(r), timestamp), range=r, doppler=radial_rel[keep] + doppler_noise[keep],
         azimuth=az, elevation=el, power=power, x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2],
@@ -199,6 +204,11 @@ def measure(scene: Scene, t: float, timestamp: float, rig: CameraRig, calib: Cal
         u=uv[:, 0], v=uv[:, 1], label=returns.label[keep].astype(np.float64),
         instance=returns.instance[keep].astype(np.float64),
     )
+
+
+def _has_pixel(uv: np.ndarray) -> np.ndarray:
+    """Rows whose projection exists (``project_to_image`` gives NaN at or behind the camera)."""
+    return np.isfinite(uv).all(axis=1)
 
 
 def keep_in_boxes(points: RadarPoints, boxes: dict[int, np.ndarray], width: int, height: int) -> RadarPoints:
@@ -217,7 +227,8 @@ def keep_in_boxes(points: RadarPoints, boxes: dict[int, np.ndarray], width: int,
 def accumulate(frames: list[RadarPoints], frame_times: list[float], scene: Scene, rig: CameraRig,
                calib: Calibration) -> RadarPoints:
     """Stack radar frames into the radar frame of the first (the newest), compensating the ego's
-    forward motion; range, angles and u, v are recomputed, everything else is kept."""
+    forward motion; range, angles and u, v are recomputed, everything else is kept, except points
+    the shift leaves without a pixel."""
     t_now = frame_times[0]
     shifted = []
     for points, t in zip(frames, frame_times):
@@ -230,5 +241,5 @@ def accumulate(frames: list[RadarPoints], frame_times: list[float], scene: Scene
         for name, values in (("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2]), ("range", r), ("azimuth", az),
                              ("elevation", el), ("u", uv[:, 0]), ("v", uv[:, 1])):
             data[:, cols.index(name)] = values
-        shifted.append(RadarPoints(data, cols))
+        shifted.append(RadarPoints(data[_has_pixel(uv)], cols))
     return RadarPoints.concat(shifted)

@@ -153,39 +153,79 @@ class SyntheticWorld:
         t0 = START_TIME + index * FRAME_SPACING_S
         return self._sample(index, f"{index + 1:05d}", scene, conditions, 0.0, t0, (index, _RENDER), 0, {})
 
-    def sequence(self, duration_s: float, scene: int = 0, labels: bool = True) -> Iterator[SensorEvent]:
-        """Time-ordered camera and radar events over ``duration_s`` seconds of one scene
-        (``scene`` picks which; the same scene number gives the same stream).
-
-        A camera event's ``sample`` pairs the image with the newest radar frame before it (and its
-        3- and 5-frame accumulation), as a recording would; unlike ``frame()`` the two are not
-        taken at the same instant, so moving objects' returns may sit a little off their boxes.
-        ``labels=False`` leaves ``sample`` out (None), for a live sensor that only needs the image:
-        the same images without the masks, boxes and radar accumulations (about a tenth of the
-        time of a 640x360 camera frame)."""
+    def live(self, duration_s: float, scene: int = 0) -> "LiveScene":
+        """One scene of ``sequence`` frame by frame, for a live source that picks which frames to
+        make (the sim driver: radar on its own clock, the camera rendering what it has time for)."""
         if not duration_s > 0:
             raise ValueError(f"duration_s must be positive, got {duration_s}")
         if not 0 <= scene < _SEQUENCE:
             raise ValueError(f"scene must be 0..{_SEQUENCE - 1}, got {scene}")
         key = _SEQUENCE + scene
         conditions, world_scene = self._scene(key, duration_s)
-        t0 = START_TIME + scene * 3600.0
-        camera = [(k / self.config.camera_hz, 0, k) for k in range(math.ceil(duration_s * self.config.camera_hz) + 1)]
-        radar = [(self._radar_time(j, key), 1, j) for j in range(math.ceil(duration_s * self.config.radar_hz) + 1)]
-        events = sorted(e for e in camera + radar if e[0] < duration_s)
+        return LiveScene(self, key, conditions, world_scene, START_TIME + scene * 3600.0, duration_s)
+
+    def sequence(self, duration_s: float, scene: int = 0) -> Iterator[SensorEvent]:
+        """Time-ordered camera and radar events over ``duration_s`` seconds of one scene
+        (``scene`` picks which; the same scene number gives the same stream).
+
+        A camera event's ``sample`` pairs the image with the newest radar frame before it (and its
+        3- and 5-frame accumulation), as a recording would; unlike ``frame()`` the two are not
+        taken at the same instant, so moving objects' returns may sit a little off their boxes.
+        ``live()`` gives the same images and radar frames one at a time, without the labels."""
+        live = self.live(duration_s, scene)
+        key, world_scene, conditions, t0 = live.key, live.scene, live.conditions, live.t0
+        camera = [(live.camera_time(k), 0, k) for k in range(live.camera_frames)]
+        radar = [(live.radar_time(j), 1, j) for j in range(live.radar_frames)]
         history: dict[int, RadarPoints] = {}
-        for t, kind, k in events:
+        for t, kind, k in sorted(camera + radar):
             if kind == 1:
                 if k not in history:
-                    history[k] = self._radar(key, world_scene, conditions, k, t0)
+                    history[k] = live.radar(k)
                 yield SensorEvent("radar", t0 + t, k, None, history[k], None)
                 for old in [j for j in history if j < k - max(ACCUMULATED_FRAMES)]:
                     del history[old]
-            elif not labels:
-                yield SensorEvent("camera", t0 + t, k, self._image(world_scene, conditions, t, (key, _RENDER, k + 1))[1],
-                                  None, None)
             else:
                 latest = math.floor(round((t - self._radar_time(0, key)) * self.config.radar_hz, 9))
                 sample = self._sample(key, f"{t0 + t:.5f}", world_scene, conditions, t, t0, (key, _RENDER, k + 1),
                                       latest, history)
                 yield SensorEvent("camera", t0 + t, k, sample.image, None, sample)
+
+
+@dataclass
+class LiveScene:
+    """The sensors of one ``sequence`` scene, any frame on demand: camera frame ``k`` at
+    ``k / camera_hz``, radar frame ``j`` at ``radar_time(j)`` seconds into the scene."""
+
+    world: SyntheticWorld
+    key: int
+    conditions: Conditions
+    scene: Scene
+    t0: float  # Unix seconds of the scene's start
+    duration_s: float
+
+    @property
+    def camera_frames(self) -> int:
+        return _ticks_before(self.duration_s, 0.0, self.world.config.camera_hz)
+
+    @property
+    def radar_frames(self) -> int:
+        return _ticks_before(self.duration_s, self.radar_time(0), self.world.config.radar_hz)
+
+    def camera_time(self, k: int) -> float:
+        return k / self.world.config.camera_hz
+
+    def radar_time(self, j: int) -> float:
+        return self.world._radar_time(j, self.key)
+
+    def image(self, k: int) -> np.ndarray:
+        """Camera frame ``k``: the image only (about a tenth of a labelled 640x360 frame's time)."""
+        return self.world._image(self.scene, self.conditions, self.camera_time(k), (self.key, _RENDER, k + 1))[1]
+
+    def radar(self, j: int) -> RadarPoints:
+        """Radar frame ``j`` (a few milliseconds: it never needs the image)."""
+        return self.world._radar(self.key, self.scene, self.conditions, j, self.t0)
+
+
+def _ticks_before(duration_s: float, phase_s: float, hz: float) -> int:
+    """How many of the times ``phase_s + n / hz`` (n = 0, 1, ...) fall before ``duration_s``."""
+    return max(0, math.ceil(round((duration_s - phase_s) * hz, 9)))
