@@ -23,11 +23,14 @@ import cv2
 import numpy as np
 
 from edge_runtime.drivers.base import SensorReading, SourceError, count
+from edge_runtime.runtime.backoff import Backoff
+from edge_runtime.runtime.logs import RateLimitedLog
 
 if TYPE_CHECKING:
     from edge_runtime.config import CameraConfig
 
 log = logging.getLogger(__name__)
+per_frame_log = RateLimitedLog(log)
 
 BACKENDS = ("auto", "v4l2", "gstreamer", "ffmpeg")
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "http", "https", "udp", "tcp", "srt")
@@ -262,7 +265,8 @@ class OpenCvCamera:
     def _grab_loop(self, capture: cv2.VideoCapture | None, stop: threading.Event) -> None:
         """Read, pace files, publish; reconnect with back-off on failure."""
         is_file = self.target.kind == "file"
-        backoff = self.reconnect_initial_s
+        # a camera that delivered for the longest wait is stable again: its next loss retries at once
+        backoff = Backoff(self.reconnect_initial_s, self.reconnect_max_s, stable_s=self.reconnect_max_s)
         wait_s = 0.0
         replaying = False  # a planned reopen at the end of a looped file, not a failure
         delivered = 0  # frames since the capture was opened
@@ -278,13 +282,13 @@ class OpenCvCamera:
                     except SourceError as error:
                         count(self.counters, "reconnect_failures")
                         self._mark_down(error.reason)
-                        wait_s, backoff = backoff, min(backoff * 2, self.reconnect_max_s)
+                        wait_s = backoff.failed()
                         replaying = False
                         continue
                     if not replaying:
                         count(self.counters, "reconnects")
                         log.info("%s: reconnected", self.target.describe())
-                    replaying, backoff, delivered = False, self.reconnect_initial_s, 0
+                    replaying, delivered = False, 0
                     period = self._file_period_s(capture) if is_file else 0.0
                     next_due = time.monotonic()
                     with self._cond:
@@ -293,7 +297,7 @@ class OpenCvCamera:
                     ok, image = capture.read()
                 except cv2.error as error:
                     ok, image = False, None
-                    log.warning("%s: OpenCV read error: %s", self.target.describe(), error)
+                    per_frame_log.warning("%s: OpenCV read error: %s", self.target.describe(), error)
                 if stop.is_set():
                     break
                 if not ok or image is None:
@@ -310,7 +314,7 @@ class OpenCvCamera:
                         continue
                     self._mark_down(f"{self.target.describe()} stopped delivering (unplugged, stream ended, "
                                     "timed out, or no decodable frame)")
-                    wait_s, backoff = backoff, min(backoff * 2, self.reconnect_max_s)
+                    wait_s = backoff.failed()
                     continue
                 image = self._conform(image)
                 if image is None:
@@ -321,6 +325,7 @@ class OpenCvCamera:
                         break
                     next_due = max(next_due + period, time.monotonic() - period)  # late: no burst to catch up
                 self._publish(image)
+                backoff.succeeded()
                 delivered += 1
         finally:
             if capture is not None:
@@ -337,7 +342,8 @@ class OpenCvCamera:
         """H x W x 3 uint8 BGR, or None (counted) for a frame that is not an image."""
         if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
             count(self.counters, "bad_frames")
-            log.warning("%s: skipped a frame of shape %s, dtype %s", self.target.describe(), image.shape, image.dtype)
+            per_frame_log.warning("%s: skipped a frame of shape %s, dtype %s", self.target.describe(), image.shape,
+                                  image.dtype)
             return None
         if image.ndim == 2 or image.shape[2] == 1:
             return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
