@@ -13,10 +13,11 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import free_port, new_instance, runtime_config, specs, subscriber_session, wait_until
+from helpers import (free_port, new_instance, running_publisher, runtime_config, specs, subscriber_session,
+                     wait_until)
 from test_drivers_replay import SPEED, dataset, replay_config  # noqa: F401 - dataset is a fixture
 
-from edge_runtime.interfaces.messages import decode_status
+from edge_runtime.interfaces.messages import decode_info, decode_status
 from edge_runtime.run import status_line
 from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
@@ -150,3 +151,16 @@ def test_driver_back_off_resets_after_a_good_period_and_counters_add_up_over_reo
         assert lost["counters"]["bad_images"] >= back["bad_images"] and lost["counters"]["reconnects"] >= 3
     finally:
         supervisor.stop()
+
+
+def test_a_querier_gets_the_info_reply_and_does_not_wait_for_its_timeout() -> None:
+    """The queryable ends every query after replying; a query left open makes the querier wait
+    for its whole timeout (20 s here) although the reply came at once."""
+    with running_publisher(NO_MODEL) as (pub, _), subscriber_session(pub.port) as session:
+        wait_until(lambda: list(session.liveliness().get(f"{pub.prefix}/alive", timeout=2.0)), 90, "the publisher")
+        started = time.monotonic()
+        replies = list(session.get(f"{pub.prefix}/info", timeout=20.0))
+        elapsed = time.monotonic() - started
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert decode_info(replies[0].ok.payload.to_bytes()).vessel == "test-vessel"
+        assert elapsed < 10.0, f"the query stayed open: {elapsed:.1f} s"

@@ -156,7 +156,8 @@ class _Outputs:
     def answer_queries(self, info: bytes) -> int:
         answered = 0
         while (query := self.queryable.try_recv()) is not None:
-            query.reply(self.info_key, info, encoding=self.info_encoding)
+            with query:  # ends the query: the querier's get() returns now, not at its timeout
+                query.reply(self.info_key, info, encoding=self.info_encoding)
             answered += 1
         return answered
 
