@@ -221,6 +221,8 @@ class RadarConfig:
 @dataclass(frozen=True)
 class PerceptionConfig:
     model: PathText  # "" = the bundled model
+    # auto = INT8 (NAME.int8.onnx beside the model) only on a CPU where it is faster (edge_runtime.precision)
+    precision: Annotated[str, one_of("auto", "fp32", "int8")]
     providers: tuple[str, ...]
     threads: Annotated[int, between(1, 64, "an integer")]
     radar_window_s: Annotated[float, up_to(10)]
@@ -463,4 +465,3 @@ def _check_combinations(config: RuntimeConfig, origin: str) -> None:
 def as_dict(config: RuntimeConfig) -> dict[str, Any]:
     """Plain dict of the configuration (for the config queryable and the logs)."""
     return dataclasses.asdict(config)
-

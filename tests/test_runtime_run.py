@@ -18,7 +18,8 @@ from helpers import free_port, subscriber_session
 from edge_runtime import config as config_module
 from edge_runtime.cli import main as usv_edge
 from edge_runtime.config import config_from_toml
-from edge_runtime.interfaces.messages import decode_detections
+from edge_runtime.interfaces.messages import decode_detections, decode_status
+from edge_runtime.precision import choose_precision
 from edge_runtime.runtime import preflight
 from edge_runtime.runtime.processes import ProcessSpec
 from edge_runtime.runtime.shm import SHM_DIR
@@ -142,11 +143,15 @@ def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Pa
     process = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--config", str(config),
                                 "--duration", "45"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = 0
+    models: list[dict[str, str]] = []
     try:
         with subscriber_session(port) as session:
             samples = session.declare_subscriber("usv/usv/perception/detections")
+            statuses = session.declare_subscriber("usv/usv/status")
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and process.poll() is None and seen < 5:
+            while time.monotonic() < deadline and process.poll() is None and (seen < 5 or not any(models)):
+                while (status := statuses.try_recv()) is not None:
+                    models += [decode_status(status.payload.to_bytes()).model]
                 sample = samples.try_recv()
                 if sample is None:
                     time.sleep(0.05)
@@ -159,5 +164,8 @@ def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Pa
             process.communicate()
     assert process.returncode == 0, err[-2000:]
     assert seen >= 5, f"only {seen} detections messages held a detection; stderr:\n{err[-2000:]}"
+    # precision = "auto": the file chosen for this CPU, and why, in the status
+    expected = choose_precision("auto", config_module.BUNDLED_MODEL).describe()
+    assert models and models[-1] == expected, (models[-1:], expected)
     # ok, or degraded with the reason on a slow machine (the autopilot feed ages past 300 ms)
     assert re.search(r"^ +\d+ s \| (ok|degraded \([^)]*\)) \| camera \d", out, re.MULTILINE), out[-2000:]

@@ -440,6 +440,8 @@ class StatusMsg:
     degraded: list[str]  # why health is not "ok" (e.g. "radar_lost", "camera: reconnecting")
     components: dict[str, ComponentStatus]
     drops: dict[str, int] = field(default_factory=dict)  # "<component>.<counter>" for every dropped_* counter
+    # The model perception loaded and why: precision, file, requested, cpu, reason ({} until it has one)
+    model: dict[str, str] = field(default_factory=dict)
 
 
 def encode_status(msg: StatusMsg) -> bytes:
@@ -464,6 +466,7 @@ def decode_status(payload: bytes | bytearray | memoryview | str) -> StatusMsg:
         seq=top.integer("seq"), stamp=top.stamp(), vessel=top.text("vessel"),
         health=top.text("health", HEALTH_STATES), degraded=top.texts("degraded"), components=components,
         drops=top.number_map("drops", integers=True),
+        model={key: top.obj("model").text(key) for key in top.data["model"]} if top.present("model") else {},
     )
 
 

@@ -44,6 +44,7 @@ from edge_runtime.interfaces.messages import (
 )
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.outputs.zenoh_session import open_session
+from edge_runtime.precision import choose_precision
 from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime.lifecycle import stop_requested
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes
@@ -94,7 +95,9 @@ def build_status(seq: int, vessel: str, records: dict[str, dict | None], specs: 
     health = "failed" if failed_critical else ("degraded" if reasons else "ok")
     drops = {f"{n}.{counter}": count for n, c in components.items()
              for counter, count in c.counters.items() if counter.startswith("dropped") and count}
-    return StatusMsg(seq, TimeStamp(time.monotonic_ns(), time.time_ns()), vessel, health, reasons, components, drops)
+    model = ((records.get("perception") or {}).get("extra") or {}).get("model", {})
+    return StatusMsg(seq, TimeStamp(time.monotonic_ns(), time.time_ns()), vessel, health, reasons, components, drops,
+                     dict(model))
 
 
 # --------------------------------------------------------------------------- preview
@@ -127,7 +130,8 @@ def render_preview(image_bgr: np.ndarray, message: DetectionsMsg, width: int) ->
 def runtime_info(config: RuntimeConfig) -> InfoMsg:
     """The ``info`` reply; a model that cannot be read is reported, not fatal (perception says why)."""
     try:
-        model = plain(ModelMetadata.from_file(config.model_path()))
+        choice = choose_precision(config.perception.precision, config.model_path())
+        model = {**plain(ModelMetadata.from_file(choice.path)), "chosen": choice.describe()}
     except Exception as error:  # MetadataError, FileNotFoundError: already the perception's failure
         model = {"error": str(error)}
     return InfoMsg(__version__, config.vessel.name, plain(as_dict(config)), model)

@@ -35,6 +35,7 @@ from edge_runtime.perception.geometry import CameraGeometry
 from edge_runtime.perception.grid import GridLookup, GridSpec, mark_detections, mark_radar, unknown_cells
 from edge_runtime.perception.sync import radar_window
 from edge_runtime.postprocess import postprocess
+from edge_runtime.precision import choose_precision
 from edge_runtime.preprocess.letterbox import LetterboxTransform, letterbox_transform
 from edge_runtime.preprocess.revp import revp_map
 from edge_runtime.runtime.health import HealthReporter
@@ -214,8 +215,12 @@ def _decoded(records: list, decode: Callable, health: HealthReporter, what: str)
 def main(config: RuntimeConfig, instance: str, name: str) -> None:
     """Process entry (runtime/processes.py): runs until ``stop_requested()``."""
     health = HealthReporter(instance, name)
-    model_path = config.model_path()
     try:
+        choice = choose_precision(config.perception.precision, config.model_path())
+        model_path = choice.path
+        health.extra["model"] = choice.describe()
+        log.info("perception: %s model %s (precision %s on a %s CPU: %s)", choice.precision.upper(),
+                 model_path.name, choice.requested, choice.cpu, choice.reason)
         model = OnnxModel(model_path, providers=config.perception.providers,
                           intra_op_threads=config.perception.threads)
         check_model(model.metadata, config.perception, config.origin, str(model_path))
