@@ -9,6 +9,8 @@ import dataclasses
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -22,6 +24,7 @@ from edge_runtime.run import status_line
 from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.processes import ProcessSpec
+from edge_runtime.runtime.shm import SHM_DIR, LatestRing, owned_instance, ring_name, unlink_instance
 from edge_runtime.runtime.supervisor import Supervisor
 
 NO_MODEL = Path("/nonexistent/model.onnx")  # the publisher's info reply says so; nothing here needs a model
@@ -164,3 +167,43 @@ def test_a_querier_gets_the_info_reply_and_does_not_wait_for_its_timeout() -> No
         assert len(replies) == 1 and replies[0].ok is not None
         assert decode_info(replies[0].ok.payload.to_bytes()).vessel == "test-vessel"
         assert elapsed < 10.0, f"the query stayed open: {elapsed:.1f} s"
+
+
+KILLED_RUNTIME = """
+import os, sys, time
+sys.path.insert(0, {tests!r})
+from test_faults import PERCEPTION
+from edge_runtime.config import config_from_toml
+from edge_runtime.runtime.shm import owned_instance
+from edge_runtime.runtime.shm import SHM_DIR, LatestRing, owned_instance, ring_name, unlink_instance
+from edge_runtime.runtime.supervisor import Supervisor
+supervisor = Supervisor(config_from_toml(""), owned_instance("fault", os.getpid()), [PERCEPTION])
+supervisor.start()
+print(supervisor.instance, flush=True)
+while True:
+    supervisor.poll()
+    time.sleep(0.05)
+"""
+
+
+def test_rings_of_a_supervisor_killed_by_sigkill_are_removed_by_the_next_start() -> None:
+    runtime = subprocess.Popen([sys.executable, "-c", KILLED_RUNTIME.format(tests=str(Path(__file__).parent))],
+                               stdout=subprocess.PIPE, text=True)
+    live = LatestRing(ring_name(owned_instance("live", os.getpid()), "camera"), 64, 2, create=True)
+    try:
+        dead_instance = runtime.stdout.readline().strip()
+        wait_until(lambda: read_health(dead_instance, ["perception"])["perception"], 60, "the perception ring")
+        runtime.kill()
+        runtime.wait(10)
+        left = sorted(SHM_DIR.glob(f"usv-{dead_instance}-*"))
+        assert {p.name.rsplit("-", 1)[-1] for p in left} >= {"supervisor", "perception"}
+        supervisor = Supervisor(runtime_config(NO_MODEL, free_port()), new_instance(), [])
+        supervisor.start()
+        supervisor.stop()
+        assert not any(p.exists() for p in left)
+        assert live.path.exists()  # a live runtime's rings are left alone
+    finally:
+        if runtime.poll() is None:
+            runtime.kill()
+        live.close()
+        unlink_instance(owned_instance("live", os.getpid()))

@@ -67,6 +67,42 @@ def unlink_instance(instance: str) -> list[str]:
     return sorted(removed)
 
 
+OWNED_INSTANCE = re.compile(r"\.?usv-[A-Za-z0-9_.]*?_pid(?P<pid>\d+)(?:[_.][A-Za-z0-9_.]*)?-")
+
+
+def owned_instance(owner: str, pid: int) -> str:
+    """An instance name that carries the pid of the process owning its rings (``<owner>_pid<pid>``),
+    so that a later run can tell rings left by a dead runtime from those of a live one."""
+    return f"{owner}_pid{pid}"
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def unlink_dead_instances() -> list[str]:
+    """Remove the rings (and half-made ring files) of every ``owned_instance`` whose owner is no
+    longer alive: a runtime killed with SIGKILL cannot clean up after itself, and its rings would
+    hold /dev/shm (tens of MB) until the next reboot. The names removed."""
+    removed = []
+    for path in SHM_DIR.iterdir():
+        owner = OWNED_INSTANCE.match(path.name)
+        if owner is None or pid_alive(int(owner["pid"])):
+            continue
+        try:
+            path.unlink()
+            removed.append(path.name)
+        except (FileNotFoundError, PermissionError):  # gone meanwhile, or another user's
+            pass
+    return sorted(removed)
+
+
 def _slot_stride(slot_bytes: int) -> int:
     return (SLOT_HEADER_BYTES + slot_bytes + 63) // 64 * 64
 

@@ -25,7 +25,7 @@ from edge_runtime.runtime import lifecycle
 from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter, read_health, silence_limit_s
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes, resolve_entry
-from edge_runtime.runtime.shm import unlink_instance
+from edge_runtime.runtime.shm import owned_instance, unlink_dead_instances, unlink_instance
 from edge_runtime.systemd import SystemdNotifier
 
 STOP_TIMEOUT_S = 5.0  # the spec: everything gone within 5 s of SIGINT/SIGTERM
@@ -102,6 +102,9 @@ class Supervisor:
     # --- starting and watching -------------------------------------------------------------
 
     def start(self) -> None:
+        stale = unlink_dead_instances()
+        if stale:
+            log.info("removed %d shared-memory rings left by runtimes that died: %s", len(stale), ", ".join(stale))
         self._health = HealthReporter(self.instance, SUPERVISOR)
         for child in self.children.values():
             self._spawn(child)
@@ -275,5 +278,6 @@ class Supervisor:
 
 
 def default_instance(config: RuntimeConfig) -> str:
-    """A per-run instance name: two runtimes on one host never share rings."""
-    return f"{config.vessel.name.replace('-', '_')}_{os.getpid()}"
+    """A per-run instance name: two runtimes on one host never share rings, and the rings of one
+    that died are recognised by the next (``owned_instance``)."""
+    return owned_instance(config.vessel.name.replace("-", "_"), os.getpid())
