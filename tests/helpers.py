@@ -22,14 +22,14 @@ import zenoh
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
 from edge_runtime.inference import OPENVINO, load_plugin
-from edge_runtime.interfaces.records import CameraFrame, camera_record_bytes, encode_camera
+from edge_runtime.interfaces.records import CameraFrame, encode_camera
 from edge_runtime.interfaces.messages import Detection, DetectionsMsg, TimeStamp, encode_detections, encode_perception
 from edge_runtime.outputs.zenoh_session import zenoh_config
 from edge_runtime.perception.grid import GridSpec
-from edge_runtime.perception.process import PERCEPTION_SLOTS, perception_slot_bytes
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.processes import PROCESSES
-from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
+from edge_runtime.runtime.shm import LatestRing, unlink_instance
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.runtime.supervisor import Supervisor
 from edge_runtime.waterscenes.schema import SEMANTIC_CLASSES, Sample
@@ -160,10 +160,8 @@ class RunningPublisher:
 def running_publisher(model: Path) -> Iterator[tuple[RunningPublisher, Supervisor]]:
     instance, port = new_instance(), free_port()
     config = runtime_config(model, port, outputs={"preview_width": 320, "preview_hz": 4.0, "status_hz": 4.0})
-    cam = config.camera
-    perception = LatestRing(ring_name(instance, "perception"), perception_slot_bytes(GridSpec()), PERCEPTION_SLOTS,
-                            create=True)
-    camera = LatestRing(ring_name(instance, "camera"), camera_record_bytes(cam.width, cam.height), 4, create=True)
+    perception = streams.open_writer(streams.PERCEPTION, instance, config)
+    camera = streams.open_writer(streams.CAMERA, instance, config)
     health = HealthReporter(instance, "perception")
     supervisor = Supervisor(config, instance, specs("publisher"))
     try:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from edge_runtime.config import config_from_toml
-from edge_runtime.mavlink.geo import VesselPoseReader
+from edge_runtime.interfaces.pose import VesselPoseReader
 from edge_runtime.mavlink.link import mavlink, mavutil
 from edge_runtime.mavlink.sectors import SectorLayout
 from edge_runtime.interfaces.messages import FREE, OCCUPIED, Detection, DetectionsMsg, GridMsg, TimeStamp, encode_perception

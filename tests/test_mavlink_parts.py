@@ -12,7 +12,7 @@ import pytest
 
 from edge_runtime.config import config_from_toml
 from edge_runtime.mavlink.bridge import FeedState, feed_state, settings_from_config
-from edge_runtime.mavlink.geo import PoseRecord, body_to_latlon, georeference_detections
+from edge_runtime.interfaces.pose import PoseRecord, body_to_latlon, georeference_detections
 from edge_runtime.mavlink.link import mavlink, parse_link_url
 from edge_runtime.mavlink.signing import SigningKeyError, read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync

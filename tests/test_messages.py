@@ -25,7 +25,7 @@ from edge_runtime.interfaces.messages import (
     TimeStamp,
     VesselPose,
 )
-from edge_runtime.mavlink.geo import PoseRecord, body_to_latlon
+from edge_runtime.interfaces.pose import PoseRecord, body_to_latlon
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "interfaces.md"
 

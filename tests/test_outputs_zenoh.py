@@ -23,13 +23,13 @@ import zenoh
 from helpers import free_port, running_publisher, specs, subscriber_session, wait_until
 
 from edge_runtime import topics
-from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
+from edge_runtime.interfaces.pose import PoseRecord
 from edge_runtime.interfaces.messages import (
     DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
 )
 from edge_runtime.outputs.publisher import build_status
 from edge_runtime.runtime.health import read_health
-from edge_runtime.runtime.shm import LatestRing, ring_name
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.stamps import Stamp
 
 
@@ -123,7 +123,7 @@ def test_detections_go_out_with_the_vessel_pose_and_latitude_longitude(model_pat
         without = published(lambda msg: True, "detections without a vessel ring")
         assert without.vessel_pose is None and (without.detections[0].lat, without.detections[0].lon) == (None, None)
 
-        vessel = LatestRing(ring_name(pub.instance, VESSEL_STREAM), VESSEL_SLOT_BYTES, 2, create=True)  # bridge starts
+        vessel = streams.open_writer(streams.VESSEL, pub.instance)  # the bridge starts
         heading_east = PoseRecord(0, lat_deg=52.0, lon_deg=4.0, alt_m=0.4, heading_deg=90.0, autopilot_system=1)
         pose_seq = itertools.count()
 

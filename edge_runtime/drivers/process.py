@@ -24,22 +24,18 @@ from edge_runtime.interfaces.records import (
     MAX_RADAR_COLUMNS,
     CameraFrame,
     RadarFrame,
-    camera_record_bytes,
     encode_camera,
     encode_radar,
-    radar_record_bytes,
 )
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.logs import RateLimitedLog
-from edge_runtime.runtime.shm import LatestRing, ring_name
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.waterscenes import formats
 from edge_runtime.waterscenes.schema import Calibration, RadarPoints
 
-CAMERA_SLOTS = 4
-RADAR_SLOTS = 16  # radar windows read several frames back
 READ_TIMEOUT_S = 0.1
 NO_DATA_S = 2.0  # open but silent this long: degraded (the source itself decides when it is lost)
 
@@ -56,11 +52,8 @@ class StreamWriter:
         self.name = name
         camera_wanted = name in ("sensors", "camera")
         radar_wanted = name == "radar" or (name == "sensors" and config.radar.driver != "none")
-        width, height = config.camera.width, config.camera.height
-        self.camera = LatestRing(ring_name(instance, "camera"), camera_record_bytes(width, height), CAMERA_SLOTS,
-                                 create=True) if camera_wanted else None
-        self.radar = LatestRing(ring_name(instance, "radar"), radar_record_bytes(config.radar.max_points),
-                                RADAR_SLOTS, create=True) if radar_wanted else None
+        self.camera = streams.open_writer(streams.CAMERA, instance, config) if camera_wanted else None
+        self.radar = streams.open_writer(streams.RADAR, instance, config) if radar_wanted else None
         self.seq = {kind: ring.last_seq + 1 for kind, ring in (("camera", self.camera), ("radar", self.radar)) if ring}
         self.fixed_calib = formats.read_calib(config.camera.calib) if config.camera.calib else None
         self.last_data = time.monotonic()

@@ -194,7 +194,7 @@ class Detection:
 class VesselPose:
     """Where the autopilot says the vessel is (HEARTBEAT, ATTITUDE, GLOBAL_POSITION_INT through the
     MAVLink bridge); a value is None until the autopilot has sent it. Keyword-only, so the bridge's
-    ring record (``mavlink.geo.PoseRecord``) can add its arrival time in front."""
+    ring record (``interfaces.pose.PoseRecord``) can add its arrival time in front."""
 
     lat_deg: float | None = None  # WGS-84
     lon_deg: float | None = None
@@ -366,6 +366,12 @@ def decode_grid(payload: bytes | bytearray | memoryview) -> GridMsg:
 # --------------------------------------------------------------------------- the perception ring record
 
 _PART_LENGTH = struct.Struct("<I")
+MAX_DETECTIONS_BYTES = 256 * 1024  # room for the detections JSON in a perception record
+
+
+def perception_record_bytes(rows: int, cols: int) -> int:
+    """The largest perception record with a grid of that size (the perception ring's slot size)."""
+    return 2 * _PART_LENGTH.size + MAX_DETECTIONS_BYTES + GRID_HEADER.size + rows * cols
 
 
 @dataclass

@@ -13,7 +13,7 @@ autopilot's own 500 ms timeout fires and it knows the sensor is gone; one STATUS
 Links: a link that cannot be opened, or that raises, is reopened with back-off; a TCP or serial link
 whose autopilot falls silent for ``LINK_TIMEOUT_S`` is reopened too. The runtime never restarts for
 it. The autopilot's ATTITUDE and GLOBAL_POSITION_INT give the vessel pose, kept in the ``vessel``
-ring for the publisher (``geo.georeference_detections``).
+stream for the publisher (``interfaces.pose.georeference_detections``).
 """
 
 from __future__ import annotations
@@ -25,15 +25,15 @@ import time
 from dataclasses import dataclass, replace
 
 from edge_runtime.config import RuntimeConfig
-from edge_runtime.mavlink.geo import VESSEL_SLOT_BYTES, VESSEL_STREAM, PoseRecord
 from edge_runtime.mavlink.link import STREAM_KINDS, LinkUrl, link_fileno, mavlink, open_link, parse_link_url
 from edge_runtime.mavlink.sectors import SectorLayout, SectorMapper, SectorReading, detection_positions, is_fresh
 from edge_runtime.mavlink.signing import read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync
 from edge_runtime.interfaces.messages import MessageError, PerceptionFrame, decode_perception
+from edge_runtime.interfaces.pose import PoseRecord
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
-from edge_runtime.runtime.shm import LatestRing, ring_name
 from edge_runtime.runtime.stamps import Stamp
 
 HEARTBEAT_PERIOD_S = 1.0
@@ -134,10 +134,9 @@ class Bridge:
         self.reading: SectorReading | None = None
         self.state = feed_state(None, 0, settings.stale_ms)
         self.pose = PoseRecord(mono_ns=0)
-        self._perception: LatestRing | None = None
+        self._perception = streams.reader(streams.PERCEPTION, instance, RING_RETRY_S)
         self._last_seq = -1
-        self._next_ring_try = 0.0
-        self._pose_ring = LatestRing(ring_name(instance, VESSEL_STREAM), VESSEL_SLOT_BYTES, 2, create=True)
+        self._pose_ring = streams.open_writer(streams.VESSEL, instance)
         self._pose_seq = self._pose_ring.last_seq + 1
         self._pose_dirty = False
         self._attitude_heard = False
@@ -313,15 +312,8 @@ class Bridge:
     # --- perception ------------------------------------------------------------------------
 
     def _read_perception(self, now: float) -> None:
-        if self._perception is None:
-            if now < self._next_ring_try:
-                return
-            self._next_ring_try = now + RING_RETRY_S
-            try:
-                self._perception = LatestRing(ring_name(self.instance, "perception"))
-            except (FileNotFoundError, ValueError):
-                return
-        record = self._perception.latest(self._last_seq)
+        ring = self._perception.ring()
+        record = ring.latest(self._last_seq) if ring is not None else None
         if record is None:
             return
         self._last_seq = record.stamp.seq
@@ -413,8 +405,7 @@ class Bridge:
             except Exception:
                 pass
             self.connection = None
-        if self._perception is not None:
-            self._perception.close()
+        self._perception.close()
         self._pose_ring.close()
 
 

@@ -3,7 +3,7 @@
 
 - ``detections`` and ``drivable_grid``: the two parts of each ``perception`` ring record, as soon
   as the record appears: the grid as it is, the detections with the vessel's pose and each
-  detection's latitude and longitude added (``mavlink.geo.georeference_detections``, from the
+  detection's latitude and longitude added (``interfaces.pose.georeference_detections``, from the
   MAVLink bridge's ``vessel`` ring; ``vessel_pose`` null while no fresh pose is there);
 - ``preview``: at ``[outputs] preview_hz``, the camera frame the newest detections came from
   (the newest frame when that one has left the ring), boxes and ranges drawn, JPEG;
@@ -28,7 +28,6 @@ from edge_runtime import __version__
 from edge_runtime import topics
 from edge_runtime.config import RuntimeConfig, as_dict
 from edge_runtime.interfaces.records import RecordError, decode_camera
-from edge_runtime.mavlink.geo import VesselPoseReader, georeference_detections
 from edge_runtime.interfaces.messages import (
     ComponentStatus,
     DetectionsMsg,
@@ -43,12 +42,14 @@ from edge_runtime.interfaces.messages import (
     split_perception,
 )
 from edge_runtime.model_metadata import ModelMetadata
+from edge_runtime.interfaces.pose import VesselPoseReader, georeference_detections
 from edge_runtime.outputs.zenoh_session import open_session
 from edge_runtime.precision import choose_precision
 from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.lifecycle import stop_requested
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes
-from edge_runtime.runtime.shm import DropCounter, LatestRing, ring_name
+from edge_runtime.runtime.shm import DropCounter, LatestRing
 from edge_runtime.runtime.supervisor import SUPERVISOR
 
 log = logging.getLogger(__name__)
@@ -198,9 +199,8 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
 
 def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs: _Outputs, poses: VesselPoseReader,
           info: bytes, specs: list[ProcessSpec]) -> None:
-    perception_name, camera_name = ring_name(instance, "perception"), ring_name(instance, "camera")
-    perception: LatestRing | None = None
-    camera: LatestRing | None = None
+    perception_reader = streams.reader(streams.PERCEPTION, instance)
+    camera_reader = streams.reader(streams.CAMERA, instance)
     drops = DropCounter()
     last_seq, latest, latest_ns = -1, None, None
     status_seq = 0
@@ -211,8 +211,7 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
     health.set_state("ok")
     while not stop_requested():
         health.beat()
-        if perception is None:
-            perception = _attach(perception_name)
+        perception = perception_reader.ring()
         record = perception.wait(last_seq, POLL_S) if perception is not None else None
         if perception is None:
             time.sleep(POLL_S)
@@ -234,8 +233,7 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
         now = time.monotonic()
         if now >= next_preview and latest is not None:
             next_preview = now + preview_period
-            camera = camera or _attach(camera_name)
-            jpeg = _preview(camera, latest, config.outputs.preview_width, health)
+            jpeg = _preview(camera_reader.ring(), latest, config.outputs.preview_width, health)
             if jpeg is not None:
                 outputs.put("preview", jpeg)
                 health.tick("preview")
@@ -264,13 +262,6 @@ def down_processes(supervisor: dict | None) -> frozenset[str]:
     """The processes the supervisor's record says are not running."""
     processes = (supervisor or {}).get("extra", {}).get("processes", {})
     return frozenset(name for name, process in processes.items() if not process.get("running"))
-
-
-def _attach(name: str) -> LatestRing | None:
-    try:
-        return LatestRing(name)
-    except FileNotFoundError:
-        return None
 
 
 def _preview(camera: LatestRing | None, latest: DetectionsMsg, width: int, health: HealthReporter) -> bytes | None:

@@ -27,7 +27,7 @@ import numpy as np
 from edge_runtime.config import PerceptionConfig, RuntimeConfig
 from edge_runtime.interfaces.records import CameraFrame, RadarFrame, RecordError, decode_camera, decode_radar
 from edge_runtime.inference import OnnxModel
-from edge_runtime.interfaces.messages import GRID_HEADER, DetectionsMsg, GridMsg, TimeStamp, encode_perception
+from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, TimeStamp, encode_perception
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.perception.fusion import FusionConfig, RadarScene, fuse
 from edge_runtime.perception.freshness import CameraCadence
@@ -38,9 +38,10 @@ from edge_runtime.postprocess import postprocess
 from edge_runtime.precision import choose_precision
 from edge_runtime.preprocess.letterbox import LetterboxTransform, letterbox_transform
 from edge_runtime.preprocess.revp import revp_map
+from edge_runtime.runtime import streams
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.lifecycle import stop_requested
-from edge_runtime.runtime.shm import DropCounter, LatestRing, ring_name
+from edge_runtime.runtime.shm import DropCounter, LatestRing
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.waterscenes.formats import read_calib
 from edge_runtime.waterscenes.schema import Calibration
@@ -49,8 +50,6 @@ log = logging.getLogger(__name__)
 
 CAMERA_LOST_S = 1.0  # no camera frame for this long: radar-only grid, "camera_lost"
 POLL_S = 0.05  # how long one wait for a camera frame lasts before the loop looks at the radar
-MAX_DETECTIONS_BYTES = 256 * 1024  # room for the detections JSON in a perception ring slot
-PERCEPTION_SLOTS = 4
 RADAR_LOST, CAMERA_LOST = "radar_lost", "camera_lost"
 
 
@@ -76,11 +75,6 @@ def check_model(metadata: ModelMetadata, perception: PerceptionConfig, origin: s
 
 def _shown(value: object) -> str:
     return str(list(value)) if isinstance(value, tuple) else str(value)
-
-
-def perception_slot_bytes(spec: GridSpec) -> int:
-    """The largest perception record: two length prefixes, the detections JSON and the grid."""
-    return 8 + MAX_DETECTIONS_BYTES + GRID_HEADER.size + spec.rows * spec.cols
 
 
 @dataclass
@@ -185,22 +179,6 @@ class _StageTimer:
         return {**self.stages, "total": round((time.monotonic_ns() - capture_mono_ns) / 1e6, 3)}
 
 
-class _Reader:
-    """A ring read by this process, attached once its writer has created it (it may start later)."""
-
-    def __init__(self, instance: str, stream: str) -> None:
-        self.name = ring_name(instance, stream)
-        self.ring: LatestRing | None = None
-
-    def get(self) -> LatestRing | None:
-        if self.ring is None:
-            try:
-                self.ring = LatestRing(self.name)
-            except FileNotFoundError:
-                return None
-        return self.ring
-
-
 def _decoded(records: list, decode: Callable, health: HealthReporter, what: str) -> list:
     frames = []
     for record in records:
@@ -232,8 +210,7 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
              model.metadata.model_version, ",".join(model.providers), *model.metadata.input_size,
              model.metadata.radar_frames)
     pipeline = Pipeline(model, config)
-    output = LatestRing(ring_name(instance, "perception"), perception_slot_bytes(pipeline.grid_spec),
-                        PERCEPTION_SLOTS, create=True)
+    output = streams.open_writer(streams.PERCEPTION, instance, config)
     try:
         _loop(pipeline, output, health, instance)
     finally:
@@ -242,7 +219,7 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
 
 
 def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instance: str) -> None:
-    camera, radar = _Reader(instance, "camera"), _Reader(instance, "radar")
+    camera, radar = streams.reader(streams.CAMERA, instance), streams.reader(streams.RADAR, instance)
     camera_drops = DropCounter()
     cadence = CameraCadence()
     seq = output.last_seq + 1
@@ -251,7 +228,7 @@ def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instan
     radar_count = pipeline.metadata.radar_frames + 4  # a few more than used: the window picks by time
     while not stop_requested():
         health.beat()
-        camera_ring, radar_ring = camera.get(), radar.get()
+        camera_ring, radar_ring = camera.ring(), radar.ring()
         if camera_ring is None:
             time.sleep(POLL_S)
         record = camera_ring.wait(last_camera_seq, POLL_S) if camera_ring is not None else None

@@ -25,22 +25,18 @@ from typing import Any
 import numpy as np
 
 from edge_runtime.config import SupervisorConfig
-from edge_runtime.runtime.shm import LatestRing, ring_name
+from edge_runtime.runtime.shm import LatestRing, RingReader
+from edge_runtime.runtime.streams import HEALTH, HEALTH_SLOT_BYTES, health_ring
 from edge_runtime.runtime.stamps import Stamp
 
 STATES = ("starting", "ok", "degraded", "failed")
 PUBLISH_PERIOD_S = 0.25
-HEALTH_SLOT_BYTES = 64 * 1024
 RATE_WINDOW_S = 2.0
 LATENCY_WINDOW = 256  # samples per stage behind p50/p99
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
 
 log = logging.getLogger(__name__)
-
-
-def health_stream(name: str) -> str:
-    return f"health-{name}"
 
 
 def proc_cpu_seconds(pid: int) -> float | None:
@@ -110,7 +106,7 @@ class HealthReporter:
         self._cpu = CpuMeter(os.getpid())
         self._seq = 0
         self._last_publish_ns = 0
-        self._ring = LatestRing(ring_name(instance, health_stream(name)), HEALTH_SLOT_BYTES, 2, create=True)
+        self._ring = LatestRing(health_ring(instance, name), HEALTH_SLOT_BYTES, HEALTH.slots, create=True)
         self._seq = self._ring.last_seq + 1
         self.publish()
 
@@ -201,10 +197,10 @@ def read_health(instance: str, names: Iterable[str], timeouts: SupervisorConfig 
     result: dict[str, dict | None] = {}
     now_ns = time.monotonic_ns()
     for name in names:
-        try:
-            with LatestRing(ring_name(instance, health_stream(name))) as ring:
-                record = ring.latest()
-        except (FileNotFoundError, ValueError):
+        with RingReader(health_ring(instance, name)) as reader:
+            ring = reader.ring()
+            record = ring.latest() if ring is not None else None
+        if ring is None:
             result[name] = None
             continue
         health = _decode(name, record.payload) if record is not None else None

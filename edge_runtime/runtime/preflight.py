@@ -86,3 +86,15 @@ def preflight(config: RuntimeConfig, model_from_option: bool = False) -> ModelMe
     check_files(config)
     check_mavlink(config)
     return check_model(config, model_from_option)
+def check_rings(config: RuntimeConfig) -> None:
+    """Every stream a process reads is written under this configuration, and the rings fit in /dev/shm."""
+    from edge_runtime.runtime.processes import enabled_processes
+    from edge_runtime.runtime.streams import StreamError, check_streams
+
+    try:
+        check_streams(config, [spec.name for spec in enabled_processes(config)])
+    except StreamError as error:
+        raise StartupError(str(error)) from None
+
+
+    check_rings(config)

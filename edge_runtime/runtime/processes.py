@@ -14,6 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from edge_runtime.config import COMBINED_DRIVERS, RuntimeConfig
+from edge_runtime.runtime import streams
+from edge_runtime.runtime.streams import Stream
 
 Entry = Callable[[RuntimeConfig, str, str], None]
 
@@ -24,6 +26,15 @@ class ProcessSpec:
     entry: str  # "module:function"
     critical: bool
     enabled: Callable[[RuntimeConfig], bool]
+
+    @property
+    def reads(self) -> tuple[Stream, ...]:
+        """The shared-memory streams it reads (runtime/streams.py lists readers and writers)."""
+        return streams.reads(self.name)
+
+    @property
+    def writes(self) -> tuple[Stream, ...]:
+        return streams.writes(self.name)
 
 
 def _combined_sensors(config: RuntimeConfig) -> bool:

@@ -14,6 +14,7 @@ so a reader never sees a half-made header, and ``unlink_instance`` removes a who
 
 from __future__ import annotations
 
+import logging
 import mmap
 import os
 import re
@@ -35,6 +36,9 @@ POLL_S = 0.001  # wait() polls: 1 ms bounds the added latency; ~3 % of a core pe
 READ_ATTEMPTS = 1000  # a writer lapping a reader this often means the reader cannot keep up at all
 INSTANCE_PATTERN = re.compile(r"[A-Za-z0-9_.]+")  # no '-': "usv-<instance>-" must be an unambiguous prefix
 STREAM_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
+
+log = logging.getLogger(__name__)
+_REPORTED: set[str] = set()  # ring problems already logged by this process
 
 
 @dataclass(frozen=True)
@@ -107,6 +111,11 @@ def _slot_stride(slot_bytes: int) -> int:
     return (SLOT_HEADER_BYTES + slot_bytes + 63) // 64 * 64
 
 
+def ring_bytes(slot_bytes: int, slots: int) -> int:
+    """The size of a ring's file: what it takes of /dev/shm."""
+    return HEADER_BYTES + slots * _slot_stride(slot_bytes)
+
+
 class LatestRing:
     """One writer (``create=True``), any number of readers; see the module docstring.
 
@@ -150,7 +159,7 @@ class LatestRing:
         """Initialise under a temporary name, then link into place: readers never see half a header."""
         if self.path.exists():
             return
-        size = HEADER_BYTES + slots * _slot_stride(slot_bytes)
+        size = ring_bytes(slot_bytes, slots)
         temporary = SHM_DIR / f".{self.name}.{os.getpid()}.tmp"
         fd = os.open(temporary, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
@@ -174,15 +183,13 @@ class LatestRing:
     def attach(cls, name: str, timeout_s: float) -> "LatestRing":
         """A reader of a ring its writer may not have created yet; FileNotFoundError after the timeout."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                return cls(name)
-            except FileNotFoundError:
-                if time.monotonic() >= deadline:
-                    raise FileNotFoundError(
-                        f"ring {SHM_DIR / name} did not appear within {timeout_s:g} s: is its writer running?"
-                    ) from None
-                time.sleep(0.02)
+        reader = RingReader(name)
+        while (ring := reader.ring()) is None:
+            if time.monotonic() >= deadline:
+                raise FileNotFoundError(f"ring {SHM_DIR / name} did not appear within {timeout_s:g} s: is its "
+                                        f"writer running?{' ' + reader.problem if reader.problem else ''}")
+            time.sleep(0.02)
+        return ring
 
     # --- writer -----------------------------------------------------------------------------
 
@@ -280,6 +287,50 @@ class LatestRing:
         self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> "LatestRing":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RingReader:
+    """The one way to read a ring whose writer may not have created it yet: it starts later, is
+    restarting, or is off under this configuration (the vessel ring without a bridge).
+
+    ``ring()`` looks for the ring at most every ``retry_s`` and keeps it once attached. A file that
+    is there but not a ring of ours (foreign, or a stale ring of another geometry) is reported once
+    per distinct error in ``problem`` and logged, then looked at again later; it never raises.
+    """
+
+    def __init__(self, name: str, retry_s: float = 0.0) -> None:
+        self.name = name
+        self.retry_s = retry_s
+        self.problem = ""
+        self._ring: LatestRing | None = None
+        self._next_try = 0.0
+
+    def ring(self) -> LatestRing | None:
+        """The attached ring, or None while it is not (yet) there."""
+        if self._ring is None and time.monotonic() >= self._next_try:
+            self._next_try = time.monotonic() + self.retry_s
+            try:
+                self._ring = LatestRing(self.name)
+                self.problem = ""
+            except FileNotFoundError:
+                pass
+            except ValueError as error:
+                self.problem = str(error)
+                if self.problem not in _REPORTED:  # once per process: one-shot readers see it every time
+                    _REPORTED.add(self.problem)
+                    log.warning("%s; will look again", error)
+        return self._ring
+
+    def close(self) -> None:
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
+
+    def __enter__(self) -> "RingReader":
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -1,7 +1,7 @@
 """The vessel's pose from the autopilot, and the obstacles' latitude and longitude from it.
 
-The bridge reads HEARTBEAT, ATTITUDE and GLOBAL_POSITION_INT and keeps the newest pose in the
-``vessel`` ring (a ``PoseRecord``, JSON); the publisher keeps one ``VesselPoseReader`` on that ring
+The MAVLink bridge reads HEARTBEAT, ATTITUDE and GLOBAL_POSITION_INT and keeps the newest pose in
+the ``vessel`` stream (a ``PoseRecord``, JSON); the publisher keeps one ``VesselPoseReader`` on it
 and adds the pose to the published detections with ``georeference_detections``: a ``vessel_pose``
 object and, per detection with a body position, ``lat`` / ``lon`` (``messages.decode_detections``
 reads them; older decoders ignore them). A pose older than ``POSE_MAX_AGE_S`` is left out rather
@@ -15,19 +15,19 @@ under a metre over the grid's 100 m.
 from __future__ import annotations
 
 import json
+import logging
 import math
-import time
 from dataclasses import asdict, dataclass, fields
 
-from edge_runtime.interfaces.messages import VesselPose
-from edge_runtime.runtime.shm import LatestRing, ring_name
+from edge_runtime.interfaces.messages import MessageError, VesselPose, _decode_pose, _load
+from edge_runtime.runtime import streams
 
 EARTH_RADIUS_M = 6378137.0
 POSE_MAX_AGE_S = 2.0
-VESSEL_STREAM = "vessel"
-VESSEL_SLOT_BYTES = 4096
 ATTACH_RETRY_S = 1.0  # how often a reader looks for the vessel ring before the bridge created it
 PUBLISHED_FIELDS = tuple(f.name for f in fields(VesselPose))
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,9 @@ class PoseRecord(VesselPose):
 
     @classmethod
     def from_json(cls, payload: bytes) -> "PoseRecord":
-        return cls(**json.loads(payload))
+        """Strict, as the zenoh decoders: a missing or mistyped field is a ``MessageError`` naming it."""
+        record = _load("pose record", payload)
+        return cls(mono_ns=record.integer("mono_ns"), **asdict(_decode_pose(record)))
 
 
 def body_to_latlon(pose: VesselPose, x_m: float, y_m: float) -> tuple[float, float] | None:
@@ -74,33 +76,25 @@ class VesselPoseReader:
     after the reader, or be disabled), then keeps it open and decodes a record only when it is new."""
 
     def __init__(self, instance: str) -> None:
-        self.name = ring_name(instance, VESSEL_STREAM)
-        self._ring: LatestRing | None = None
-        self._next_attach = 0.0
+        self._reader = streams.reader(streams.VESSEL, instance, ATTACH_RETRY_S)
         self._seq = -1
         self._pose: PoseRecord | None = None
 
     def latest(self) -> PoseRecord | None:
         """The newest pose the bridge wrote (None: no bridge, no autopilot heard yet, or unreadable)."""
-        if self._ring is None and time.monotonic() >= self._next_attach:
-            self._next_attach = time.monotonic() + ATTACH_RETRY_S
-            try:
-                self._ring = LatestRing(self.name)
-            except (FileNotFoundError, ValueError):
-                return None
-        record = self._ring.latest(self._seq) if self._ring is not None else None
+        ring = self._reader.ring()
+        record = ring.latest(self._seq) if ring is not None else None
         if record is not None:
             self._seq = record.stamp.seq
             try:
                 self._pose = PoseRecord.from_json(record.payload)
-            except (ValueError, TypeError):
+            except MessageError as error:
                 self._pose = None
+                log.warning("vessel pose record %d ignored: %s", record.stamp.seq, error)
         return self._pose
 
     def close(self) -> None:
-        if self._ring is not None:
-            self._ring.close()
-            self._ring = None
+        self._reader.close()
 
     def __enter__(self) -> "VesselPoseReader":
         return self
