@@ -255,6 +255,8 @@ class MavlinkConfig:
     url: str
     source_system: Annotated[int, MAV_ID]
     source_component: Annotated[int, MAV_ID]
+    autopilot_system: Annotated[int, MAV_ID]  # the autopilot is accepted only by these ids (its MAV_SYSID ...
+    autopilot_component: Annotated[int, MAV_ID]  # ... and component, 1 on ArduPilot and PX4)
     rate_hz: Annotated[float, up_to(50)]
     hfov_deg: Annotated[float, between(0, 360)]  # 0 = the camera's hfov_deg
     yaw_deg: Annotated[float, between(-360, 360)]

@@ -19,10 +19,11 @@ import pytest
 
 from edge_runtime.config import config_from_toml
 from edge_runtime.interfaces.pose import VesselPoseReader
-from edge_runtime.mavlink.link import mavlink, mavutil
+from edge_runtime.mavlink.bridge import Bridge, settings_from_config
+from edge_runtime.mavlink.link import LINK_TIMEOUT_S, mavlink, mavutil
 from edge_runtime.mavlink.sectors import SectorLayout
 from edge_runtime.interfaces.messages import FREE, OCCUPIED, Detection, DetectionsMsg, GridMsg, TimeStamp, encode_perception
-from edge_runtime.runtime.health import read_health
+from edge_runtime.runtime.health import HealthReporter, read_health
 from edge_runtime.runtime.shm import LatestRing, ring_name, unlink_instance
 from edge_runtime.runtime.stamps import Stamp
 from edge_runtime.runtime.supervisor import child_main
@@ -31,6 +32,7 @@ HFOV, MAX_RANGE = 90.0, 40.0
 LAYOUT = SectorLayout(hfov_deg=HFOV, sectors=72, min_distance_m=1.0, max_distance_m=MAX_RANGE)
 OBSTACLE_RANGE, OBSTACLE_BEARING = 22.0, 17.0
 CLOCK_OFFSET_NS = 7_000_000_000  # the fake autopilot's clock runs 7 s ahead of ours
+STALE_MS = 300
 pytestmark = pytest.mark.timeout(120)
 
 
@@ -40,18 +42,18 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return sock.getsockname()[1]
 
 
-def scene_frame(seq: int, stamp: Stamp, degraded: tuple[str, ...] = ()) -> bytes:
+def scene_frame(seq: int, stamp: Stamp, degraded: tuple[str, ...] = (), range_m: float = OBSTACLE_RANGE) -> bytes:
     """Open water seen out to 50 m ahead and 30 m each side, with one buoy-sized obstacle (1 m
     across) at a known bearing and range, detected and ranged by radar."""
     cell, ahead, side = 0.5, 50.0, 30.0
     cells = np.full((round(ahead / cell), round(2 * side / cell)), FREE, np.uint8)
     b = math.radians(OBSTACLE_BEARING)
-    x, y = OBSTACLE_RANGE * math.cos(b), OBSTACLE_RANGE * math.sin(b)
+    x, y = range_m * math.cos(b), range_m * math.sin(b)
     xs, ys = np.meshgrid(np.arange(0.0, ahead, cell) + cell / 2, np.arange(-side, side, cell) + cell / 2, indexing="ij")
     cells[np.hypot(xs - x, ys - y) <= 0.5] = OCCUPIED
     time_stamp = TimeStamp(stamp.mono_ns, stamp.wall_ns)
     grid = GridMsg(seq, time_stamp, cell, 0.0, ahead, -side, side, cells)
-    buoy = Detection(1, "buoy", 0.9, (600.0, 300.0, 640.0, 340.0), OBSTACLE_RANGE, OBSTACLE_BEARING, -0.2, 3.0,
+    buoy = Detection(1, "buoy", 0.9, (600.0, 300.0, 640.0, 340.0), range_m, OBSTACLE_BEARING, -0.2, 3.0,
                      (x, y), "radar", 7)
     detections = DetectionsMsg(seq, time_stamp, seq, [seq], {"total": 30.0}, list(degraded), [buoy])
     return encode_perception(detections, grid)
@@ -77,7 +79,7 @@ def start_bridge(url: str, extra: str = "") -> Rig:
     instance = f"t{os.getpid()}_{uuid.uuid4().hex[:8]}"
     config = config_from_toml(
         f'[mavlink]\nurl = "{url}"\nrate_hz = 20.0\nhfov_deg = {HFOV}\nmax_distance_m = {MAX_RANGE}\n'
-        f"min_distance_m = 1.0\nobstacle_3d = true\n{extra}", "test.toml")
+        f"min_distance_m = 1.0\nobstacle_3d = true\nstale_ms = {STALE_MS}\n{extra}", "test.toml")
     ring = LatestRing(ring_name(instance, "perception"), 128 * 1024, 4, create=True)
     process = multiprocessing.get_context("spawn").Process(
         target=child_main, args=("edge_runtime.mavlink.bridge:main", config, instance, "mavlink", logging.INFO))
@@ -99,6 +101,7 @@ class Autopilot:
 
     def __init__(self, url: str, key: bytes | None = None) -> None:
         self.url, self.key = url, key
+        self.lat_deg = 52.0
         self.received: list[tuple[float, object]] = []
         self.open()
 
@@ -123,7 +126,7 @@ class Autopilot:
                 mav.heartbeat_send(mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
                                    mavlink.MAV_STATE_ACTIVE)
                 mav.attitude_send(1000, 0.01, -0.02, math.radians(90.0), 0, 0, 0)
-                mav.global_position_int_send(1000, int(52.0 * 1e7), int(4.0 * 1e7), 1500, 500, 100, 0, 0, 9000)
+                mav.global_position_int_send(1000, int(self.lat_deg * 1e7), int(4.0 * 1e7), 1500, 500, 100, 0, 0, 9000)
             message = self.link.recv_match(blocking=True, timeout=0.02)
             if message is None:
                 continue
@@ -227,7 +230,8 @@ def test_stale_perception_stops_the_stream_within_400_ms_and_says_so(udp_rig: tu
     assert len(stopped) == 1, [m.text for m in of_type(after, "STATUSTEXT")]
     assert of_type(after, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_CRITICAL
 
-    feed(rig, autopilot, 1.0, degraded=("radar_lost",))  # fresh again, but degraded: sent, status CRITICAL
+    # fresh again, but degraded: sent at once, and reported once it held for the hysteresis' 2 s
+    feed(rig, autopilot, 3.0, degraded=("radar_lost",))
     resumed = [m for t, m in autopilot.received if m.get_type() == "OBSTACLE_DISTANCE" and t > sent_after[-1] + 1.0]
     assert resumed
     recent = autopilot.received[-40:]
@@ -239,7 +243,8 @@ def test_never_sends_a_frame_that_arrives_already_stale(udp_rig: tuple[Rig, Auto
     rig, autopilot = udp_rig
     autopilot.pump(20.0, until=lambda m: m.get_type() == "HEARTBEAT")
     for _ in range(20):
-        old = Stamp(len(rig.written), time.monotonic_ns() - 400_000_000, time.time_ns() - 400_000_000)
+        age_ns = (STALE_MS + 100) * 1_000_000
+        old = Stamp(len(rig.written), time.monotonic_ns() - age_ns, time.time_ns() - age_ns)
         rig.ring.write(scene_frame(old.seq, old), old)
         rig.written.append(old)
         autopilot.pump(0.05)
@@ -325,3 +330,170 @@ def test_a_key_file_others_can_read_keeps_the_bridge_down_and_says_chmod(tmp_pat
     finally:
         stop_bridge(rig)
         autopilot.close()
+
+
+def forged(encode, key: bytes, timestamp: int, system: int = 1, component: int = 1) -> bytes:
+    """One message from ``system``/``component`` on link 0, signed with ``key`` at ``timestamp``;
+    ``encode(mav)`` makes it."""
+    mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+    if key:
+        mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, timestamp
+    return encode(mav).pack(mav)
+
+
+def boat_heartbeat(mav):
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                                mavlink.MAV_STATE_ACTIVE)
+
+
+def wait_for_pose(rig: Rig, autopilot: Autopilot, lat_deg: float, seconds: float = 10.0) -> bool:
+    with VesselPoseReader(rig.instance) as reader:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            rig.write()
+            autopilot.pump(0.1)
+            pose = reader.latest()
+            if pose is not None and pose.lat_deg == pytest.approx(lat_deg):
+                return True
+    return False
+
+
+def test_one_forged_packet_with_the_last_timestamp_does_not_switch_signing_off(tmp_path: Path) -> None:
+    key = bytes(range(32))
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(key)
+    key_file.chmod(0o600)
+    port = free_port()
+    autopilot = Autopilot(f"udpin:127.0.0.1:{port}", key=key)
+    rig = start_bridge(f"udpout:127.0.0.1:{port}", f'signing_key_file = "{key_file}"')
+    try:
+        assert autopilot.pump(20.0, until=lambda m: m.get_type() == "HEARTBEAT")
+        assert wait_for_pose(rig, autopilot, 52.0), "the signed autopilot's pose arrives"
+        # the attack: the autopilot's stream (link 0, system 1, component 1), a bad signature, timestamp 2^48-1
+        autopilot.link.write(forged(boat_heartbeat, bytes(32), 2**48 - 1))
+        autopilot.lat_deg = 53.0
+        assert wait_for_pose(rig, autopilot, 53.0), "genuine signed packets are still accepted after the attack"
+        autopilot.received.clear()
+        feed(rig, autopilot, 0.5)
+        assert of_type(autopilot.received, "OBSTACLE_DISTANCE"), "and the feed runs on"
+        health = read_health(rig.instance, ["mavlink"])["mavlink"]
+        assert health["counters"]["signature_rejected"] >= 1 and health["counters"]["signature_bad"] >= 1
+        assert health["state"] == "ok", health["reason"]
+    finally:
+        stop_bridge(rig)
+        autopilot.close()
+
+
+def test_only_the_configured_autopilot_moves_the_pose(udp_rig: tuple[Rig, Autopilot]) -> None:
+    rig, autopilot = udp_rig
+    autopilot.pump(20.0, until=lambda m: m.get_type() == "HEARTBEAT")
+    assert wait_for_pose(rig, autopilot, 52.0)
+    spoof_position = lambda mav: mav.global_position_int_encode(  # noqa: E731
+        1000, int(10.0 * 1e7), int(4.0 * 1e7), 1500, 500, 100, 0, 0, 9000)
+    with VesselPoseReader(rig.instance) as reader:
+        lats = set()
+        for _ in range(30):  # a second autopilot (system 77) on the link, claiming lat 10
+            autopilot.link.write(forged(boat_heartbeat, b"", 0, system=77))
+            autopilot.link.write(forged(spoof_position, b"", 0, system=77))
+            rig.write()
+            autopilot.pump(0.05)
+            pose = reader.latest()
+            lats.add(pose.lat_deg if pose is not None else None)
+    assert lats == {52.0}, lats
+    health = read_health(rig.instance, ["mavlink"])["mavlink"]
+    assert health["counters"]["other_autopilot_heartbeats"] >= 10
+    assert health["state"] == "degraded" and "another autopilot appeared (system 77 component 1)" in health["reason"]
+    assert health["extra"]["autopilot"] == "system 1 component 1: heard"
+    assert health["extra"]["other_autopilots"] == ["system 77 component 1"]
+    asked = {m.target_system for m in of_type(autopilot.received, "COMMAND_LONG")}
+    assert asked == {1}, "pose streams are asked of the configured autopilot only"
+
+
+def test_latency_at_the_bound_is_one_steady_stale_and_no_stale_frame_is_sent(udp_rig: tuple[Rig, Autopilot]) -> None:
+    """Perception that alternates fresh and stale frames (its latency at the bound): every fresh one
+    is sent, no stale one, and the autopilot hears one "feed stopped" and a steady CRITICAL, at 1 Hz."""
+    rig, autopilot = udp_rig
+    autopilot.pump(20.0, until=lambda m: m.get_type() == "HEARTBEAT")
+    feed(rig, autopilot, 1.0)
+    autopilot.received.clear()
+    stale_range, stale_age_ns = 30.0, (STALE_MS + 300) * 1_000_000
+    start = time.monotonic()
+    for i in range(40):  # 4 s at 10 frames/s, every other frame already stale when it lands
+        stamp = Stamp.now(len(rig.written))
+        if i % 2:
+            stamp = Stamp(stamp.seq, stamp.mono_ns - stale_age_ns, stamp.wall_ns - stale_age_ns)
+        rig.ring.write(scene_frame(stamp.seq, stamp, range_m=stale_range if i % 2 else OBSTACLE_RANGE), stamp)
+        rig.written.append(stamp)
+        autopilot.pump(0.1)
+    window_s = time.monotonic() - start
+    got = autopilot.received
+    nearest = [min(m.distances) / 100.0 for m in of_type(got, "OBSTACLE_DISTANCE")]
+    assert nearest and all(abs(d - OBSTACLE_RANGE) < 1.0 for d in nearest), "only fresh frames go out"
+    texts = [m.text for m in of_type(got, "STATUSTEXT")]
+    assert len(texts) == 1 and "feed stopped" in texts[0], texts
+    beats = of_type(got, "HEARTBEAT")
+    assert len(beats) <= window_s / 0.5 + 1, f"{len(beats)} HEARTBEATs in {window_s:.1f} s"
+    assert all(b.system_status == mavlink.MAV_STATE_CRITICAL for b in beats[1:])
+    health = read_health(rig.instance, ["mavlink"])["mavlink"]
+    assert health["counters"]["feed_stops"] == 1 and health["counters"]["stale_crossings"] >= 5
+    feed(rig, autopilot, 3.0)  # fresh again for longer than the 2 s hold
+    assert "perception ok" in of_type(autopilot.received, "STATUSTEXT")[-1].text
+    assert of_type(autopilot.received, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_ACTIVE
+
+
+def test_a_long_statustext_arrives_whole_in_mavlink2_chunks(udp_rig: tuple[Rig, Autopilot]) -> None:
+    rig, autopilot = udp_rig
+    autopilot.pump(20.0, until=lambda m: m.get_type() == "HEARTBEAT")
+    flags = ("camera_lost", "radar_lost", "perception_over_budget", "grid_partial")
+    feed(rig, autopilot, 1.0, degraded=flags)
+    texts = of_type(autopilot.received, "STATUSTEXT")
+    assert all(len(m.text) <= 50 for m in texts)
+    assert all(m.id == 0 and m.chunk_seq == 0 for m in texts if len(m.text) < 50 and m.id == 0)
+    chunks = [m for m in texts if m.id != 0]
+    assert chunks and len({m.id for m in chunks}) == 1
+    assert [m.chunk_seq for m in chunks] == list(range(len(chunks)))
+    assert "".join(m.text for m in chunks) == "usv-edge: degraded: " + ", ".join(flags)
+
+
+def test_no_autopilot_or_only_bad_signatures_is_degraded_with_a_count_and_few_log_lines(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The bridge in this process (for its log): first nobody answers, then a peer with the wrong
+    key floods it with signed heartbeats."""
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(bytes(range(32)))
+    key_file.chmod(0o600)
+    port = free_port()
+    peer = Autopilot(f"udpin:127.0.0.1:{port}", key=bytes(32))
+    config = config_from_toml(f'[mavlink]\nurl = "udpout:127.0.0.1:{port}"\nsigning_key_file = "{key_file}"\n')
+    instance = f"t{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    health = HealthReporter(instance, "mavlink")
+    bridge = Bridge(settings_from_config(config), instance, health)
+    caplog.set_level(logging.INFO)
+
+    def run(seconds: float, flood: bool = False) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            bridge.step()
+            if not flood:
+                continue  # nobody answers
+            if peer.received:  # the peer knows the bridge's address once it heard from it
+                for _ in range(20):
+                    peer.link.mav.heartbeat_send(mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                 0, 0, mavlink.MAV_STATE_ACTIVE)
+            peer.pump(0.005)
+
+    try:
+        run(LINK_TIMEOUT_S + 0.5)
+        assert health.state == "degraded" and health.reason.endswith("autopilot system 1 component 1 not heard")
+        run(2.0, flood=True)
+        assert health.state == "degraded", health.reason
+        assert "autopilot system 1 component 1 not heard: packets arrive but fail the signature check" in health.reason
+        assert health.counters["signature_rejected"] >= 100 and health.counters["signature_bad"] >= 100
+        lines = [r.getMessage() for r in caplog.records]
+        assert not [line for line in lines if "sig mismatch" in line], "pymavlink's per-packet lines stay out"
+        assert len([line for line in lines if "signature" in line]) <= 2, lines
+    finally:
+        bridge.close()
+        health.close()
+        peer.close()
+        unlink_instance(instance)

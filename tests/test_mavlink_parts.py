@@ -1,4 +1,5 @@
-"""The bridge's pure parts: link URLs, the signing key file, TIMESYNC, feed state, georeferencing."""
+"""The bridge's pure parts: link URLs, the signing key file and signature check, TIMESYNC, feed state
+and its hysteresis, STATUSTEXT chunks, georeferencing."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge_runtime.config import config_from_toml
-from edge_runtime.mavlink.bridge import FeedState, feed_state, settings_from_config
+from edge_runtime.config import ConfigError, config_from_toml
+from edge_runtime.mavlink.bridge import settings_from_config
+from edge_runtime.mavlink.feed import RECOVER_S, FeedState, Hysteresis, feed_state, statustext_chunks
 from edge_runtime.interfaces.pose import PoseRecord, body_to_latlon, georeference_detections
 from edge_runtime.mavlink.link import mavlink, parse_link_url
-from edge_runtime.mavlink.signing import SigningKeyError, read_signing_key
+from edge_runtime.mavlink.signing import SignatureCheck, SigningKeyError, read_signing_key
 from edge_runtime.mavlink.timesync import TimeSync
 from edge_runtime.interfaces.messages import (
     FREE, Detection, DetectionsMsg, GridMsg, PerceptionFrame, TimeStamp, VesselPose, decode_detections,
@@ -119,8 +121,6 @@ def test_feed_state_and_what_the_autopilot_is_told() -> None:
     assert stale == feed_state(frame(now - 900_000_000, []), now, 300), "one stale state, whatever the age"
     severity, text = stale.statustext()
     assert severity == mavlink.MAV_SEVERITY_CRITICAL and "feed stopped" in text and len(text) <= 50
-    long = FeedState("degraded", "camera_lost, radar_lost, and a very long reason besides").statustext()[1]
-    assert len(long) == 50
 
 
 def test_body_points_to_latitude_and_longitude() -> None:
@@ -154,3 +154,97 @@ def test_georeferenced_detections_keep_the_schema_and_add_the_pose() -> None:
     stale = json.loads(georeference_detections(payload, pose, now_ns=1_000 + 3_000_000_000))
     assert stale["vessel_pose"] is None and stale["detections"][0]["lat"] is None
     assert math.isclose(json.loads(georeference_detections(payload, None, 0))["detections"][0]["range_m"], 20.0)
+
+
+def signed_packet(key: bytes, timestamp: int, lat_deg: float = 52.0, system: int = 1) -> bytes:
+    """A GLOBAL_POSITION_INT from ``system`` component 1, link 0, signed with ``key`` at ``timestamp``."""
+    mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=1)
+    mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, timestamp
+    return mav.global_position_int_encode(0, int(lat_deg * 1e7), 0, 0, 0, 0, 0, 0, 0).pack(mav)
+
+
+def receiver(key: bytes) -> tuple[mavlink.MAVLink, SignatureCheck]:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=196)
+    mav.robust_parsing = True
+    mav.signing.secret_key = key
+    check = SignatureCheck(key)
+    check.install(mav)
+    return mav, check
+
+
+def test_a_forged_packet_with_the_largest_timestamp_cannot_lock_out_the_autopilot() -> None:
+    key, wrong = bytes(range(32)), bytes(32)
+    mav, check = receiver(key)
+    now = 500_000_000_000  # about 2016 in the 10 us units since 2015
+    assert mav.parse_char(signed_packet(key, now)).get_type() == "GLOBAL_POSITION_INT"
+    forged = mav.parse_char(signed_packet(wrong, 2**48 - 1, lat_deg=10.0))  # the attack: one bad signature
+    assert forged.get_type() == "BAD_DATA" and forged.reason == "Invalid signature"
+    later = mav.parse_char(signed_packet(key, now + 100, lat_deg=53.0))
+    assert later.get_type() == "GLOBAL_POSITION_INT" and later.lat == 530_000_000, "the autopilot is still heard"
+    assert (check.verified, check.bad_signature, check.replayed) == (2, 1, 0)
+    assert mav.signing.timestamp < 2**48 - 1, "a forged timestamp never becomes the one we send with"
+
+
+def test_genuine_replays_and_old_new_streams_are_refused() -> None:
+    key = bytes(range(32))
+    mav, check = receiver(key)
+    packet = signed_packet(key, 10_000_000)
+    assert mav.parse_char(packet).get_type() == "GLOBAL_POSITION_INT"
+    assert mav.parse_char(packet).get_type() == "BAD_DATA", "the same packet again is a replay"
+    # a stream never seen before may start at most 60 s behind the newest timestamp we know
+    assert mav.parse_char(signed_packet(key, 10_000_000 - 6_000_001, system=2)).get_type() == "BAD_DATA"
+    assert mav.parse_char(signed_packet(key, 10_000_000 - 5_000_000, system=3)).get_type() == "GLOBAL_POSITION_INT"
+    assert (check.verified, check.replayed) == (2, 2)
+
+
+def alternating(hysteresis: Hysteresis, seconds: float, step_s: float, pattern) -> list[tuple[float, FeedState]]:
+    """Feed ``pattern(i)`` every ``step_s``; the reported changes with their times."""
+    changes = []
+    for i in range(round(seconds / step_s)):
+        if hysteresis.update(pattern(i), i * step_s):
+            changes.append((i * step_s, hysteresis.reported))
+    return changes
+
+
+def test_hysteresis_reports_a_flapping_feed_as_one_steady_stale() -> None:
+    ok, stale = FeedState("ok"), FeedState("stale", "frames over 450 ms old")
+    # latency near the bound: fresh for 100 ms, stale for 50 ms, for a minute
+    changes = alternating(Hysteresis(), 60.0, 0.05, lambda i: stale if i % 3 == 2 else ok)
+    assert [state for _, state in changes] == [ok, stale], "one ok, then one stale for the whole minute"
+    # stale one frame interval in every 2.5 s: the worst a 2 s hold allows is a change pair per relapse
+    changes = alternating(Hysteresis(), 60.0, 0.05, lambda i: stale if i % 50 == 49 else ok)
+    assert len(changes) <= 1 + 2 * 60 / (RECOVER_S + 0.05) and all(
+        later - earlier >= RECOVER_S for (earlier, a), (later, b) in zip(changes, changes[1:]) if b == ok)
+
+
+def test_hysteresis_worse_at_once_better_after_the_hold() -> None:
+    hysteresis = Hysteresis(hold_s=2.0)
+    assert hysteresis.update(FeedState("ok"), 0.0), "leaving 'waiting' needs no hold"
+    assert hysteresis.update(FeedState("degraded", "radar_lost"), 1.0)
+    assert hysteresis.update(FeedState("stale", "x"), 1.5), "worse: at once"
+    assert not hysteresis.update(FeedState("degraded", "radar_lost"), 2.0)
+    assert not hysteresis.update(FeedState("ok"), 3.9)
+    assert hysteresis.update(FeedState("ok"), 4.0) and hysteresis.reported == FeedState("ok")
+    assert hysteresis.update(FeedState("degraded", "radar_lost"), 4.1)
+    assert not hysteresis.update(FeedState("degraded", "camera_lost"), 4.2), "another reason waits like a recovery"
+
+
+@pytest.mark.parametrize("length", [0, 49, 50, 51, 100, 137])
+def test_statustext_fits_one_field_or_goes_in_mavlink2_chunks(length: int) -> None:
+    text = "".join(chr(ord("a") + i % 26) for i in range(length))
+    chunks = statustext_chunks(text, 7)
+    assert all(len(chunk) <= 50 for _, _, chunk in chunks)
+    assert b"".join(chunk for _, _, chunk in chunks) == text.encode()
+    if length <= 50:
+        assert chunks == [(0, 0, text.encode())]
+    else:
+        assert [(i, s) for i, s, _ in chunks] == [(7, n) for n in range(len(chunks))]
+        assert len(chunks[-1][2]) < 50, "the last chunk is short (its NUL ends the text)"
+
+
+@pytest.mark.parametrize("field", ["autopilot_system", "autopilot_component"])
+@pytest.mark.parametrize("value", [0, 256])
+def test_autopilot_ids_are_mavlink_ids(field: str, value: int) -> None:
+    assert config_from_toml("").mavlink.autopilot_system == 1 and config_from_toml("").mavlink.autopilot_component == 1
+    with pytest.raises(ConfigError, match=rf"vessel\.toml: mavlink\.{field}: expected an integer from 1 to 255"):
+        config_from_toml(f"[mavlink]\n{field} = {value}\n", "vessel.toml")

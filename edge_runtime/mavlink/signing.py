@@ -6,6 +6,8 @@ so a file open to group or others is refused outright, with the command that fix
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import re
 import stat
 from pathlib import Path
@@ -49,3 +51,46 @@ def read_signing_key(path: str | Path) -> bytes:
     raise SigningKeyError(
         f"{FIELD} = {str(path)!r}: holds {len(data)} bytes; expected {KEY_BYTES} raw bytes or 64 hex digits; {make}"
     )
+
+
+NEW_STREAM_SLACK = 6_000_000  # 60 s in the 10 us units of a signature timestamp
+
+
+class SignatureCheck:
+    """Incoming MAVLink 2 signatures, checked in the safe order: the signature first, and only a
+    packet whose signature verified may advance its stream's timestamp.
+
+    pymavlink's own check stores a stream's (link id, system, component) timestamp before it compares
+    the signature, so one forged packet with timestamp 2^48-1 makes every genuine packet of that
+    stream afterwards look replayed: signing then silently rejects the real autopilot for good.
+    ``install`` puts this check in place of pymavlink's on one connection, so the stream table is
+    ours whatever pymavlink does. Counts what it rejects; logs nothing per packet."""
+
+    def __init__(self, key: bytes) -> None:
+        self.key = key
+        self.streams: dict[tuple[int, int, int], int] = {}  # (link id, system, component) -> last timestamp
+        self.verified = 0
+        self.bad_signature = 0
+        self.replayed = 0  # a verified signature with a timestamp not newer than its stream's
+
+    def install(self, mav) -> None:
+        """Make ``mav`` (a pymavlink ``MAVLink``) check with this; its signing state keeps the
+        timestamp we send with."""
+        mav.check_signature = lambda msgbuf, system, component: self.check(mav.signing, msgbuf, system, component)
+
+    def check(self, signing, msgbuf: bytearray, system: int, component: int) -> bool:
+        """True for a packet signed with our key and newer than anything its stream sent before."""
+        digest = hashlib.sha256(self.key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self.bad_signature += 1
+            return False
+        timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        stream = (msgbuf[-13], system, component)
+        last = self.streams.get(stream)
+        if (timestamp <= last) if last is not None else (timestamp + NEW_STREAM_SLACK < signing.timestamp):
+            self.replayed += 1
+            return False
+        self.streams[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)  # we never send with a timestamp behind theirs
+        self.verified += 1
+        return True
