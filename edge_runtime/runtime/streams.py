@@ -68,12 +68,12 @@ HEALTH_SLOT_BYTES = 64 * 1024
 RADAR_HISTORY = 5 + 4  # the most radar frames a model accumulates (5), plus a few: the window picks by time
 
 CAMERA = Stream("camera", "CameraFrame", "records.encode_camera / decode_camera", 4, _camera_bytes,
-                ("sensors", "camera"), (), ("perception", "publisher"),
+                ("sensors", "camera"), (), ("perception", "publisher", "recorder"),
                 lambda c: c.camera.driver != "none", 4,
                 "every camera frame at [camera] width x height, BGR, with its capture stamp (and calibration "
-                "from sim and replay); the publisher draws its preview on it")
+                "from sim and replay); the publisher draws its preview on it, the recorder keeps it")
 RADAR = Stream("radar", "RadarFrame", "records.encode_radar / decode_radar", 16, _radar_bytes,
-               ("sensors", "radar"), (), ("perception",),
+               ("sensors", "radar"), (), ("perception", "recorder"),
                lambda c: c.radar.driver != "none", RADAR_HISTORY,
                "every radar frame, up to [radar] max_points WaterScenes columns; perception reads a window "
                "of the newest before each image")
@@ -166,6 +166,10 @@ def check_streams(config: RuntimeConfig, running: Iterable[str], free_bytes: int
     return total
 
 
+DOC_BEGIN = "<!-- the stream table: generated from edge_runtime/runtime/streams.py by `python -m edge_runtime.runtime.streams` -->"
+DOC_END = "<!-- end of the stream table -->"
+
+
 def ring_section() -> str:
     """The stream table as the Markdown table of docs/interfaces.md."""
     rows = ["| stream | record | codec | slots | writer | readers | what |", "| --- | --- | --- | --- | --- | --- | --- |"]
@@ -174,3 +178,21 @@ def ring_section() -> str:
         rows.append(f"| `{s.name}` | `{s.record}` | `{s.codec}` | {s.slots} | {' or '.join(s.writers)} | "
                     f"{readers} | {s.description} |")
     return "\n".join(rows) + "\n"
+
+
+def with_ring_section(doc: str) -> str:
+    """``doc`` with the text between ``DOC_BEGIN`` and ``DOC_END`` replaced by ``ring_section()``."""
+    head, begin, rest = doc.partition(DOC_BEGIN)
+    _, end, tail = rest.partition(DOC_END)
+    if not begin or not end:
+        raise ValueError(f"the document has no stream table markers: put {DOC_BEGIN!r} and {DOC_END!r} around it")
+    return f"{head}{DOC_BEGIN}\n{ring_section()}{DOC_END}{tail}"
+
+
+if __name__ == "__main__":  # regenerate the table in docs/interfaces.md after changing STREAMS
+    import sys
+    from pathlib import Path
+
+    doc_path = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/interfaces.md")
+    doc_path.write_text(with_ring_section(doc_path.read_text()))
+    print(f"{doc_path}: stream table regenerated")
