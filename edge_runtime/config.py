@@ -205,7 +205,8 @@ class TiMmwaveOptions:
 class Ars548Options:
     address: str  # multicast group of the detection lists, or a unicast address to bind
     port: Annotated[int, PORT]
-    interface: str  # local address of the NIC facing the radar
+    interface: str  # the NIC facing the radar: a name (eth1) or its address; "" = the one on sensor_address's subnet
+    sensor_address: str  # the radar's own IPv4 address (factory 10.13.1.113), to find that interface by
     silence_timeout_s: Positive
 
 

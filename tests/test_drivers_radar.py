@@ -7,6 +7,8 @@ pyserial's loop:// carry the bytes.
 
 from __future__ import annotations
 
+import ipaddress
+import logging
 import math
 import os
 import re
@@ -53,7 +55,8 @@ def test_ti_round_trip_keeps_every_point() -> None:
     xyz = np.column_stack([points["x"], points["y"], points["z"]])
     np.testing.assert_allclose(out["range"], np.linalg.norm(xyz, axis=1), atol=1e-4)
     assert np.isnan(out["u"]).all() and (out["label"] == -1).all() and (out["timestamp"] == 1700000000.5).all()
-    assert parser.counters == {"frames": 1, "bad_packets": 0, "garbage_bytes": 0, "bad_points": 0}
+    assert parser.counters == {"frames": 1, "bad_packets": 0, "unsupported_packets": 0, "garbage_bytes": 0,
+                               "bad_points": 0}
 
 
 def hand_built_ti_packet(points: list[tuple[float, float, float, float]], snr_tenths: list[int] | None,
@@ -459,6 +462,37 @@ def test_ars548_udp_counts_bad_datagrams_and_delivers_good_ones() -> None:
         source.close()
 
 
+def test_ars548_udp_keeps_std_flagged_detections_and_rate_limits_its_warnings(caplog) -> None:
+    """Per datagram, 20 times a second: every bad one counted, the log one line per window with the
+    count of the rest; a detection whose only flag is an invalid STD is delivered."""
+    source = Ars548Udp(address="127.0.0.1", port=0, silence_timeout_s=5.0)
+    source.open()
+    try:
+        points = random_points(np.random.default_rng(14), 3)
+        flagged = encode_ars548_detections(points, invalid_flags=np.array([0x20, 0x01, 0x80]))
+        with caplog.at_level(logging.WARNING, logger="edge_runtime.drivers.ars548"):
+            send_udp(source.local_address, [b"garbage"] * 30 + [flagged])
+            readings = read_frames(source, 1)
+        assert [len(r.data) for r in readings] == [2]
+        counters = source.counters
+        assert (counters["bad_datagrams"], counters["invalid_detections"], counters["std_invalid_detections"]) == (
+            30, 1, 2)
+        lines = [r.getMessage() for r in caplog.records]
+        assert len(lines) == 1 and "8-byte header" in lines[0]
+    finally:
+        source.close()
+
+
+def test_ti_bad_packets_are_counted_each_and_logged_once_per_window(caplog) -> None:
+    bad = hand_built_ti_packet([(1.0, 5.0, 0.5, 0.0)], [1], total_extra=1024)
+    good = hand_built_ti_packet([(1.0, 5.0, 0.5, 0.0)], [1], frame_number=3)
+    parser = TlvStreamParser()
+    with caplog.at_level(logging.WARNING, logger="edge_runtime.drivers.ti_mmwave"):
+        frames = parser.feed(bad * 25 + good)
+    assert [f.frame_number for f in frames] == [3] and parser.counters["bad_packets"] == 25
+    assert len([r for r in caplog.records if "skipped" in r.getMessage()]) == 1
+
+
 def test_ars548_port_in_use_and_bad_group_are_reported() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
@@ -484,13 +518,24 @@ def loopback_multicast_works(group: str) -> bool:
         return bool(select.select([probe], [], [], 0.5)[0])
 
 
-def test_ars548_multicast_group_on_loopback() -> None:
+@pytest.mark.parametrize(("interface", "sensor_address", "why"), [
+    ("lo", "", "lo (127.0.0.1), as configured"),
+    ("127.0.0.1", "", "lo (127.0.0.1), as configured"),
+    ("", "127.0.0.9", "lo (127.0.0.1), the interface on the radar's subnet 127.0.0.0/8 (sensor_address 127.0.0.9)"),
+], ids=["by-name", "by-address", "by-sensor-subnet"])
+def test_ars548_multicast_group_on_loopback(interface: str, sensor_address: str, why: str, caplog) -> None:
+    """The group is joined on the named interface (or the one on the radar's subnet) and the start
+    log says which; a datagram sent to the group on lo arrives where this machine delivers multicast
+    on the loopback interface at all (containers may not)."""
     group = "224.0.2.2"
-    if not loopback_multicast_works(group):
-        pytest.skip("this machine does not deliver multicast on the loopback interface")
-    source = Ars548Udp(address=group, port=0, interface="127.0.0.1")
-    source.open()
+    source = Ars548Udp(address=group, port=0, interface=interface, sensor_address=sensor_address)
+    with caplog.at_level(logging.INFO, logger="edge_runtime.drivers.ars548"):
+        source.open()
     try:
+        assert source.joined.address == "127.0.0.1"
+        assert f"ARS548: joined multicast group 224.0.2.2:{source.local_address[1]} on {why}" in caplog.text
+        if not loopback_multicast_works(group):
+            pytest.skip("joined and logged; this machine does not deliver multicast on the loopback interface")
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
             sender.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
             datagram = encode_ars548_detections(random_points(np.random.default_rng(12), 5))
@@ -498,6 +543,41 @@ def test_ars548_multicast_group_on_loopback() -> None:
         assert len(read_frames(source, 1)) == 1
     finally:
         source.close()
+
+
+LOCAL = {"lo": ipaddress.IPv4Interface("127.0.0.1/8"), "eth0": ipaddress.IPv4Interface("192.168.1.20/24"),
+         "eth1": ipaddress.IPv4Interface("10.13.1.166/24")}
+
+
+@pytest.mark.parametrize(("interface", "sensor_address", "address", "why"), [
+    ("", "10.13.1.113", "10.13.1.166", "eth1 (10.13.1.166), the interface on the radar's subnet 10.13.1.0/24"),
+    ("eth0", "10.13.1.113", "192.168.1.20", "eth0 (192.168.1.20), as configured"),
+    ("10.13.1.166", "", "10.13.1.166", "eth1 (10.13.1.166), as configured"),
+    ("0.0.0.0", "10.13.1.113", "0.0.0.0", "0.0.0.0 as configured: the kernel picks"),
+    ("", "172.16.0.5", "0.0.0.0", "0.0.0.0: no interface is on the subnet of sensor_address 172.16.0.5 (lo 127.0.0.1/8, "
+                                  "eth0 192.168.1.20/24, eth1 10.13.1.166/24), so the kernel picks"),
+    ("", "", "0.0.0.0", "0.0.0.0: neither interface nor sensor_address is set"),
+], ids=["radar-subnet", "by-name", "by-address", "explicit-any", "no-subnet-match", "nothing-known"])
+def test_ars548_interface_is_the_one_facing_the_radar(interface, sensor_address, address, why) -> None:
+    """On a vessel with several network cards: the card on the radar's subnet, not the default route's."""
+    join = ars548.resolve_interface(interface, sensor_address, LOCAL)
+    assert join.address == address and join.why.startswith(why)
+    assert join.guessed == (address == "0.0.0.0" and interface != "0.0.0.0")
+
+
+@pytest.mark.parametrize(("interface", "sensor_address", "message"), [
+    ("eth7", "", "ARS548 interface 'eth7' is neither the name nor the IPv4 address of an interface of this machine "
+                 "(lo 127.0.0.1/8, eth0 192.168.1.20/24, eth1 10.13.1.166/24)"),
+    ("10.9.9.9", "", "ARS548 interface '10.9.9.9' is neither"),
+    ("", "radar.local", "ARS548 sensor_address 'radar.local' is not an IPv4 address"),
+])
+def test_ars548_interface_mistakes_are_named(interface, sensor_address, message) -> None:
+    with pytest.raises(SourceError, match=re.escape(message)):
+        ars548.resolve_interface(interface, sensor_address, LOCAL)
+
+
+def test_ars548_local_interfaces_include_loopback() -> None:
+    assert ars548.local_ipv4_interfaces()["lo"] == ipaddress.IPv4Interface("127.0.0.1/8")
 
 
 # --- WaterScenes radar CSV replay ----------------------------------------------------------------
@@ -597,7 +677,7 @@ def test_radar_sources_build_from_their_config_sections(tmp_path: Path) -> None:
     source = TiMmwaveSerial.from_config(ti.radar)
     assert (source.port, source.baud, source._watch.after_s) == ("loop://", 115200, 0.5)
     ars = Ars548Udp.from_config(load_config().radar)
-    assert (ars.address, ars.port, ars.interface) == ("224.0.2.2", 42102, "0.0.0.0")
+    assert (ars.address, ars.port, ars.interface, ars.sensor_address) == ("224.0.2.2", 42102, "", "10.13.1.113")
     write_recording(tmp_path, [1.0, 1.1])
     replay = config_from_toml(
         f'[camera]\ndriver = "opencv"\n[radar]\ndriver = "radar_csv"\n'

@@ -59,7 +59,7 @@ Detection record (44 bytes, offsets within the record):
 | --- | --- | --- | --- |
 | +0 | f_AzimuthAngle | f32 | rad, (A) positive to the left (ISO 8855: x forward, y left, z up) |
 | +4 | f_AzimuthAngleSTD | f32 | rad |
-| +8 | u_InvalidFlags | u8 | (A) any bit set: the detection is skipped and counted |
+| +8 | u_InvalidFlags | u8 | bits 0x01 range, 0x04 azimuth, 0x10 elevation, 0x40 range rate invalid: skipped; 0x02, 0x08, 0x20, 0x80 only their STD: kept, counted |
 | +9 | f_ElevationAngle | f32 | rad, positive up |
 | +13 | f_ElevationAngleSTD | f32 | rad |
 | +17 | f_Range | f32 | m, from the sensor |
@@ -82,6 +82,7 @@ synchronised); the sensor time travels on ``Ars548DetectionList``.
 
 from __future__ import annotations
 
+import fcntl
 import ipaddress
 import logging
 import select
@@ -94,6 +95,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edge_runtime.drivers.base import SensorReading, SilenceWatch, SourceError, count, radar_points_from_xyz
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.waterscenes.schema import RadarPoints
 
 if TYPE_CHECKING:
@@ -132,7 +134,12 @@ HEADER_BYTES = 8  # ServiceID, MethodID, PayloadLength: what PayloadLength does 
 MAX_DETECTIONS = 800
 METHOD_DETECTION_LIST = 336
 IGNORED_METHODS = {329: "ObjectList", 380: "Status"}
-INVALID_FLAG_MASK = 0xFF  # (A) which u_InvalidFlags bits make a detection unusable
+# u_InvalidFlags: one bit per measured quantity and one per its standard deviation (as the open-source
+# drivers name them). The measurement bits make a detection unusable; a missing STD does not.
+INVALID_RANGE, INVALID_RANGE_STD, INVALID_AZIMUTH, INVALID_AZIMUTH_STD = 0x01, 0x02, 0x04, 0x08
+INVALID_ELEVATION, INVALID_ELEVATION_STD, INVALID_RANGE_RATE, INVALID_RANGE_RATE_STD = 0x10, 0x20, 0x40, 0x80
+INVALID_MEASUREMENT_MASK = INVALID_RANGE | INVALID_AZIMUTH | INVALID_ELEVATION | INVALID_RANGE_RATE
+INVALID_STD_MASK = INVALID_RANGE_STD | INVALID_AZIMUTH_STD | INVALID_ELEVATION_STD | INVALID_RANGE_RATE_STD
 MAX_DATAGRAMS_PER_READ = 64  # a flood cannot keep read() from returning
 MAX_RANGE_M = 1500.0  # (A) the sensor's range limit; beyond it (or beyond the speed limit) a field is corrupt
 MAX_RANGE_RATE_MPS = 100.0  # (A)
@@ -175,8 +182,10 @@ class Ars548DetectionList:
     elevation_rad: np.ndarray
     range_rate_mps: np.ndarray
     rcs_dbsm: np.ndarray
-    invalid_detections: int  # flagged by the sensor
+    invalid_detections: int  # a measurement flagged invalid by the sensor: skipped
+    std_invalid_detections: int  # kept: only a standard deviation flagged invalid
     bad_detections: int  # NaN, non-positive or out-of-range range, angles or velocity
+    first_bad_byte: int | None = None  # datagram offset of the first of those
 
     def to_radar_points(self, timestamp: float) -> RadarPoints:
         r, az, el = self.range_m, self.azimuth_rad, self.elevation_rad
@@ -212,16 +221,11 @@ def parse_datagram(data: bytes) -> Ars548DetectionList | None:
     az = records["f_AzimuthAngle"].astype(np.float64)
     el = records["f_ElevationAngle"].astype(np.float64)
     rate = records["f_RangeRate"].astype(np.float64)
-    invalid = (records["u_InvalidFlags"] & INVALID_FLAG_MASK) != 0
+    invalid = (records["u_InvalidFlags"] & INVALID_MEASUREMENT_MASK) != 0
     with np.errstate(invalid="ignore"):
         plausible = ((r > 0) & (r <= MAX_RANGE_M) & (np.abs(az) <= np.pi) & (np.abs(el) <= np.pi / 2)
                      & (np.abs(rate) <= MAX_RANGE_RATE_MPS))  # NaN fails every comparison
     bad = ~plausible & ~invalid
-    if bad.any():
-        first = int(np.flatnonzero(bad)[0])
-        log.warning("ARS548 DetectionList SQC %d: %d detections with NaN or impossible fields skipped "
-                    "(first: detection %d at byte %d)", int(header["SQC"]), int(bad.sum()), first,
-                    DETECTIONS_OFFSET + first * DETECTION_DTYPE.itemsize)
     keep = ~(invalid | bad)
     return Ars548DetectionList(
         sensor_time_ns=int(header["Timestamp_Seconds"]) * 1_000_000_000 + int(header["Timestamp_Nanoseconds"]),
@@ -233,7 +237,9 @@ def parse_datagram(data: bytes) -> Ars548DetectionList | None:
         range_rate_mps=rate[keep],
         rcs_dbsm=records["s_RCS"][keep].astype(np.float64),
         invalid_detections=int(invalid.sum()),
+        std_invalid_detections=int((((records["u_InvalidFlags"] & INVALID_STD_MASK) != 0) & keep).sum()),
         bad_detections=int(bad.sum()),
+        first_bad_byte=DETECTIONS_OFFSET + int(np.argmax(bad)) * DETECTION_DTYPE.itemsize if bad.any() else None,
     )
 
 
@@ -270,34 +276,100 @@ def encode_ars548_detections(
     return header.tobytes() + records.tobytes() + trailer.tobytes() + bytes(RESERVED_BYTES)
 
 
+SIOCGIFADDR, SIOCGIFNETMASK = 0x8915, 0x891B  # Linux ioctls: an interface's IPv4 address and netmask
+ANY_INTERFACE = "0.0.0.0"
+
+
+def local_ipv4_interfaces() -> dict[str, ipaddress.IPv4Interface]:
+    """Interface name -> its (primary) IPv4 address and netmask, for every interface that has one."""
+    found: dict[str, ipaddress.IPv4Interface] = {}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        for _, name in socket.if_nameindex():
+            request = struct.pack("256s", name.encode()[:15])
+            try:
+                address = socket.inet_ntoa(fcntl.ioctl(probe.fileno(), SIOCGIFADDR, request)[20:24])
+                netmask = socket.inet_ntoa(fcntl.ioctl(probe.fileno(), SIOCGIFNETMASK, request)[20:24])
+            except OSError:  # no IPv4 address on this one
+                continue
+            found[name] = ipaddress.IPv4Interface(f"{address}/{netmask}")
+    return found
+
+
+@dataclass(frozen=True)
+class JoinInterface:
+    """Where to join the multicast group: ``address`` goes to IP_ADD_MEMBERSHIP, ``why`` to the log."""
+
+    address: str
+    why: str
+    guessed: bool = False  # 0.0.0.0 because nothing better was found: worth a warning
+
+
+def resolve_interface(
+    interface: str, sensor_address: str, interfaces: dict[str, ipaddress.IPv4Interface] | None = None
+) -> JoinInterface:
+    """The local interface facing the radar: ``interface`` as a name (eth1) or a local IPv4 address;
+    "" = the one whose subnet holds ``sensor_address`` (the radar's own address); 0.0.0.0 = let the
+    kernel choose (the default route's interface, which need not face the radar)."""
+    interfaces = local_ipv4_interfaces() if interfaces is None else interfaces
+    listing = ", ".join(f"{name} {net.with_prefixlen}" for name, net in interfaces.items()) or "none with IPv4"
+    kernel = "the kernel picks the interface (the default route's, which need not face the radar)"
+    if interface == ANY_INTERFACE:
+        return JoinInterface(ANY_INTERFACE, f"0.0.0.0 as configured: {kernel}")
+    if interface:
+        for name, net in interfaces.items():
+            if interface in (name, str(net.ip)):
+                return JoinInterface(str(net.ip), f"{name} ({net.ip}), as configured")
+        raise SourceError(f"ARS548 interface {interface!r} is neither the name nor the IPv4 address of an interface "
+                          f"of this machine ({listing}); set radar.ars548.interface to the one facing the radar")
+    if not sensor_address:
+        return JoinInterface(ANY_INTERFACE, f"0.0.0.0: neither interface nor sensor_address is set, so {kernel}", True)
+    try:
+        sensor = ipaddress.IPv4Address(sensor_address)
+    except ValueError:
+        raise SourceError(f"ARS548 sensor_address {sensor_address!r} is not an IPv4 address (the radar's own "
+                          "address, e.g. 10.13.1.113)") from None
+    for name, net in interfaces.items():
+        if sensor in net.network:
+            return JoinInterface(str(net.ip), f"{name} ({net.ip}), the interface on the radar's subnet "
+                                              f"{net.network} (sensor_address {sensor})")
+    return JoinInterface(ANY_INTERFACE, f"0.0.0.0: no interface is on the subnet of sensor_address {sensor} "
+                                        f"({listing}), so {kernel}", True)
+
+
 class Ars548Udp:
-    """Receives the sensor's UDP stream: ``address`` is the multicast group (joined on ``interface``,
-    the address of the local NIC facing the radar) or a unicast address to bind (tests, a relay)."""
+    """Receives the sensor's UDP stream: ``address`` is the multicast group (joined on the interface
+    ``resolve_interface`` picks from ``interface`` and ``sensor_address``) or a unicast address to bind
+    (tests, a relay)."""
 
     def __init__(
         self,
         address: str = "224.0.2.2",
         port: int = 42102,
-        interface: str = "0.0.0.0",
+        interface: str = "",
         silence_timeout_s: float = 2.0,
         receive_buffer_bytes: int = 4 << 20,
+        sensor_address: str = "",
     ) -> None:
         self.address = address
         self.port = port
         self.interface = interface
+        self.sensor_address = sensor_address
+        self.joined: JoinInterface | None = None  # where the group was joined, once open
         self.receive_buffer_bytes = receive_buffer_bytes
         self.counters: dict[str, int] = {
             "datagrams": 0, "frames": 0, "bad_datagrams": 0, "ignored_messages": 0,
-            "invalid_detections": 0, "bad_detections": 0,
+            "invalid_detections": 0, "std_invalid_detections": 0, "bad_detections": 0,
         }
         self._sock: socket.socket | None = None
         self._watch = SilenceWatch(f"ARS548 on {address}:{port}", silence_timeout_s)
+        self._log = RateLimitedLog(log)  # bad datagrams and detections can come 20 times a second
 
     @classmethod
     def from_config(cls, radar: RadarConfig) -> Ars548Udp:
         """The source of a ``[radar]`` section with driver = "ars548"."""
         options = radar.ars548
-        return cls(options.address, options.port, options.interface, options.silence_timeout_s)
+        return cls(options.address, options.port, options.interface, options.silence_timeout_s,
+                   sensor_address=options.sensor_address)
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -312,23 +384,32 @@ class Ars548Udp:
             raise SourceError(
                 f"ARS548 address {self.address!r} is not an IPv4 address (e.g. the group 224.0.2.2)"
             ) from None
+        join = resolve_interface(self.interface, self.sensor_address) if multicast else None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if multicast:  # other listeners (a logger, a second driver) may share the group's port
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer_bytes)
             sock.bind((self.address, self.port))
-            if multicast:
-                membership = socket.inet_aton(self.address) + socket.inet_aton(self.interface)
+            if join is not None:
+                membership = socket.inet_aton(self.address) + socket.inet_aton(join.address)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
             sock.setblocking(False)
         except OSError as error:
             sock.close()
+            on = f" (interface {join.why})" if join is not None else ""
             raise SourceError(
-                f"cannot listen for ARS548 on {self.address}:{self.port} (interface {self.interface}): "
-                f"{error.strerror or error} (port in use, or the interface address not on this machine?)"
+                f"cannot listen for ARS548 on {self.address}:{self.port}{on}: {error.strerror or error} "
+                "(port in use, or the interface down?)"
             ) from None
         self._sock = sock
+        self.joined = join
+        port = sock.getsockname()[1]
+        if join is None:
+            log.info("ARS548: listening on %s:%d (unicast: no multicast group joined)", self.address, port)
+        else:
+            log.log(logging.WARNING if join.guessed else logging.INFO, "ARS548: joined multicast group %s:%d on %s",
+                    self.address, port, join.why)
         self._watch.heard()
 
     def read(self, timeout_s: float) -> list[SensorReading]:
@@ -360,14 +441,19 @@ class Ars548Udp:
             detections = parse_datagram(data)
         except PacketError as error:
             count(self.counters, "bad_datagrams")
-            log.warning("ARS548 datagram from %s:%d skipped: %s", sender[0], sender[1], error)
+            self._log.warning("ARS548 datagram from %s:%d skipped: %s", sender[0], sender[1], error)
             return None
         if detections is None:
             count(self.counters, "ignored_messages")
             return None
         count(self.counters, "frames")
         count(self.counters, "invalid_detections", detections.invalid_detections)
+        count(self.counters, "std_invalid_detections", detections.std_invalid_detections)
         count(self.counters, "bad_detections", detections.bad_detections)
+        if detections.first_bad_byte is not None:
+            self._log.warning("ARS548 DetectionList SQC %d from %s:%d: %d detections with NaN or impossible fields "
+                              "skipped (first at byte %d)", detections.sequence, sender[0], sender[1],
+                              detections.bad_detections, detections.first_bad_byte)
         return SensorReading("radar", mono_ns, detections.to_radar_points(wall_s))
 
     def close(self) -> None:

@@ -1,20 +1,39 @@
-"""TI mmWave out-of-box demo: the UART TLV stream of detected points, parsed apart from the port.
+"""TI mmWave radar demos: the UART TLV stream of detected points, parsed apart from the port.
 
-Wire format (mmWave SDK 3.x out-of-box demo, all little-endian), one packet per radar frame:
+Every TI demo starts a packet with the magic word ``02 01 04 03 06 05 08 07`` and a little-endian
+header, but the header's size and field order differ between demos. The parser tries the known
+layouts (``LAYOUTS``) and keeps the one whose TLV chain ends where the packet's own length says;
+then the header version and the TLV types decide what it reads. The xWR14xx and xWR6844 layouts are taken by the platform field alone; the people-counting
+layouts only when the SDK layout does not fit and they hold at least one TLV. All integers
+little-endian; offsets from the magic word:
 
-| bytes | field |
-| --- | --- |
-| 0-7 | magic word ``02 01 04 03 06 05 08 07`` |
-| 8-39 | u32 version, totalPacketLen (header included), platform, frameNumber, timeCpuCycles, numDetectedObj, numTLVs, subFrameNumber |
-| 40- | numTLVs times: u32 type, u32 length (of the value, header excluded), value |
-|     | zero padding up to totalPacketLen (the demo pads to a multiple of 32 bytes) |
+| demo | header | TLV length | read |
+| --- | --- | --- | --- |
+| mmWave SDK 3.x out-of-box demo, Radar Toolbox demos | 40 bytes: u32 version (8), totalPacketLen (12), platform (16), frameNumber (20), timeCpuCycles (24), numDetectedObj (28), numTLVs (32), subFrameNumber (36) | of the value | yes |
+| xWR14xx demos (platform 0x...1443) | 36 bytes: the same without subFrameNumber | of the value | yes |
+| xWR6844 3D people tracking (platform 0x...6844) | 44 bytes: the 40-byte fields with numDetectedObjMinor (32) before numTLVs (36) and subFrameNumber (40) | of the value | yes |
+| 3D people counting lab | 48 bytes: u32 version, totalPacketLen, platform, frameNumber, subFrameNumber, chirpMargin, frameMargin, uartSentTime, trackProcessTime; u16 numTLVs (44), checksum | value + its 8-byte header | no: named, skipped |
+| 2D people counting lab | 52 bytes: u32 version, platform (12), timestamp, totalPacketLen (20), frameNumber, subFrameNumber, chirpMargin, frameMargin, uartSentTime, trackProcessTime; u16 numTLVs (48), checksum | value + 8 | no: named, skipped |
 
-TLV type 1 (detected points): numDetectedObj times float32 x, y, z (m), velocity (m/s, radial);
-type 7 (side info): numDetectedObj times int16 snr, noise in 0.1 dB. Other types (range profile,
-heatmaps, statistics, temperature) are skipped. The sensor frame is x right, y forward (boresight),
-z up; points come out in the WaterScenes radar frame (X right, Y down, Z forward). Assumptions:
-velocity is the range rate (positive = moving away), as WaterScenes' doppler; the SNR stands in for
-the power column.
+TLVs are u32 type, u32 length, value; the packet is zero-padded to a multiple of 32 bytes. Read:
+
+- type 1, detected points (SDK 3.x and later): numDetectedObj x float32 x, y, z (m), velocity (m/s);
+- type 7, side info (with type 1): numDetectedObj x int16 snr, noise in 0.1 dB;
+- type 1020, compressed point cloud (current IWR6843 Radar Toolbox demos): float32 elevationUnit,
+  azimuthUnit, dopplerUnit, rangeUnit, snrUnit, then per point int8 elevation, int8 azimuth,
+  int16 doppler, uint16 range, uint16 snr, each value times its unit (angles in radians);
+  x = r cos(el) sin(az), y = r cos(el) cos(az), z = r sin(el).
+
+Other TLV types (range profile, heatmaps, statistics, targets) are skipped. A stream this driver
+cannot read is named once and its packets counted (``unsupported_packets``), never guessed at:
+mmWave SDK 1.x/2.x (header version below 3.0: type 1 is then u16 count, u16 xyzQFormat and 12-byte
+int16 records rangeIdx, dopplerIdx, peakVal, x, y, z, whose velocity is a Doppler bin index that
+needs the chirp configuration to become m/s), the people-counting labs, and frames whose points
+come in a TLV not listed above (e.g. 301 of the xWRL6432 demos, 1000 spherical points).
+
+The sensor frame is x right, y forward (boresight), z up; points come out in the WaterScenes radar
+frame (X right, Y down, Z forward). Assumptions: velocity is the range rate (positive = moving
+away, as TI documents for type 1 and WaterScenes' doppler); the SNR stands in for the power column.
 
 The parser never trusts a length field: it resynchronises on the magic word after garbage, and a
 packet whose lengths disagree (a TLV past the packet end, more padding than the demo writes, point
@@ -28,6 +47,7 @@ import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -35,6 +55,7 @@ import numpy as np
 import serial
 
 from edge_runtime.drivers.base import SensorReading, SilenceWatch, SourceError, count, radar_points_from_xyz
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.waterscenes.schema import RadarPoints
 
 if TYPE_CHECKING:
@@ -43,12 +64,18 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MAGIC = bytes((0x02, 0x01, 0x04, 0x03, 0x06, 0x05, 0x08, 0x07))
-HEADER = struct.Struct("<8s8I")  # magic + 8 u32 = 40 bytes
 TLV_HEADER = struct.Struct("<2I")
 TLV_DETECTED_POINTS = 1
 TLV_SIDE_INFO = 7
+TLV_COMPRESSED_POINTS = 1020
+OUT_OF_BOX_TLVS = frozenset(range(1, 11))  # what the SDK out-of-box demo can send
+POINT_TLVS_NOT_READ = {301: "xWRL6432 point cloud", 1000: "spherical point cloud", 1010: "people-tracking target list"}
 POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("velocity", "<f4")])
 SIDE_INFO_DTYPE = np.dtype([("snr", "<i2"), ("noise", "<i2")])
+POINT_UNIT_DTYPE = np.dtype([("elevation", "<f4"), ("azimuth", "<f4"), ("doppler", "<f4"), ("range", "<f4"),
+                             ("snr", "<f4")])
+COMPRESSED_POINT_DTYPE = np.dtype([("elevation", "i1"), ("azimuth", "i1"), ("doppler", "<i2"), ("range", "<u2"),
+                                   ("snr", "<u2")])
 PACKET_ALIGN = 32
 MAX_PADDING = PACKET_ALIGN - 1
 MAX_PACKET_BYTES = 1 << 20  # heatmap TLVs make big packets; more than this is a corrupt length
@@ -57,15 +84,88 @@ MAX_POINTS = 4096
 # the UART has no checksum: a flipped exponent bit must not become an obstacle
 MAX_RANGE_M = 1000.0
 MAX_SPEED_MPS = 100.0
-DEFAULT_VERSION = 0x03060004  # SDK 3.6 (informational only)
+FIRST_READ_SDK_MAJOR = 3  # SDK 1.x/2.x point records are Q-format integers with Doppler bin indices
+DEFAULT_VERSION = 0x03060004  # SDK 3.6 (what encode_ti_frame writes)
 DEFAULT_PLATFORM = 0x000A6843  # IWR6843
 CLI_BAUD = 115200
 CLI_LINE_TIMEOUT_S = 3.0
 CLI_PROMPT = "mmwDemo:/>"
 
 
+@dataclass(frozen=True)
+class HeaderLayout:
+    """One demo's packet header: its fields after the magic word, in wire order (struct codes)."""
+
+    demo: str
+    fields: tuple[tuple[str, str], ...]
+    tlv_length_includes_header: bool = False
+    readable: bool = True
+    sdk_version: bool = False  # the version field is the mmWave SDK's (major.minor.bugfix.build)
+    platforms: tuple[int, ...] = ()  # only for these platforms (low 16 bits of the field), instead of the SDK's
+    fallback: bool = False  # tried when the SDK layout does not fit, and only with at least one TLV
+
+    @cached_property
+    def struct(self) -> struct.Struct:
+        return struct.Struct("<" + "".join(code for _, code in self.fields))
+
+    @cached_property
+    def size(self) -> int:
+        return len(MAGIC) + self.struct.size
+
+    def offset(self, name: str) -> int:
+        """Byte offset of a header field from the magic word (for messages)."""
+        names = [field for field, _ in self.fields]
+        return len(MAGIC) + struct.calcsize("<" + "".join(code for _, code in self.fields[: names.index(name)]))
+
+    def unpack(self, buf: bytes | bytearray) -> dict[str, int]:
+        values = self.struct.unpack_from(buf, len(MAGIC))
+        return dict(zip((field for field, _ in self.fields), values))
+
+
+_SDK_FIELDS = (("version", "I"), ("totalPacketLen", "I"), ("platform", "I"), ("frameNumber", "I"),
+               ("timeCpuCycles", "I"), ("numDetectedObj", "I"))
+SDK_LAYOUT = HeaderLayout("mmWave SDK out-of-box demo (40-byte header)",
+                          _SDK_FIELDS + (("numTLVs", "I"), ("subFrameNumber", "I")), sdk_version=True)
+XWR14XX_LAYOUT = HeaderLayout("xWR14xx demo (36-byte header without subFrameNumber)",
+                              _SDK_FIELDS + (("numTLVs", "I"),), sdk_version=True, platforms=(0x1443,))
+PEOPLE_TRACKING_LAYOUT = HeaderLayout(
+    "xWR6844 3D people-tracking demo (44-byte header with numDetectedObjMinor)",
+    _SDK_FIELDS + (("numDetectedObjMinor", "I"), ("numTLVs", "I"), ("subFrameNumber", "I")), platforms=(0x6844,))
+_COUNTING_TAIL = (("chirpMargin", "I"), ("frameMargin", "I"), ("uartSentTime", "I"), ("trackProcessTime", "I"),
+                  ("numTLVs", "H"), ("checksum", "H"))
+PEOPLE_COUNTING_3D_LAYOUT = HeaderLayout(
+    "3D people-counting lab (48-byte header, TLV lengths include their header)",
+    (("version", "I"), ("totalPacketLen", "I"), ("platform", "I"), ("frameNumber", "I"), ("subFrameNumber", "I"))
+    + _COUNTING_TAIL, tlv_length_includes_header=True, readable=False, fallback=True)
+PEOPLE_COUNTING_2D_LAYOUT = HeaderLayout(
+    "2D people-counting lab (52-byte header, TLV lengths include their header)",
+    (("version", "I"), ("platform", "I"), ("timestamp", "I"), ("totalPacketLen", "I"), ("frameNumber", "I"),
+     ("subFrameNumber", "I")) + _COUNTING_TAIL, tlv_length_includes_header=True, readable=False, fallback=True)
+LAYOUTS = (SDK_LAYOUT, XWR14XX_LAYOUT, PEOPLE_TRACKING_LAYOUT, PEOPLE_COUNTING_3D_LAYOUT, PEOPLE_COUNTING_2D_LAYOUT)
+PLATFORM_OFFSET = 16  # where every layout but the 2D people-counting one has its platform field
+HEADER_PEEK = PLATFORM_OFFSET + 4
+
+
 class PacketError(ValueError):
     """A packet that cannot be trusted; the parser skips past its magic word."""
+
+
+class UnsupportedPacket(ValueError):
+    """A sound packet of a stream this driver does not read: skipped whole, the stream named once."""
+
+    def __init__(self, kind: str, reason: str, size: int) -> None:
+        super().__init__(reason)
+        self.kind = kind  # what repeats per packet: one log line per kind and window
+        self.reason = reason
+        self.size = size
+
+
+def describe_version(version: int) -> str:
+    return f"{version >> 24}.{(version >> 16) & 0xFF}.{(version >> 8) & 0xFF}.{version & 0xFF}"
+
+
+def describe_platform(platform: int) -> str:
+    return f"xWR{platform & 0xFFFF:04X} (platform 0x{platform:X})"
 
 
 @dataclass(frozen=True)
@@ -79,9 +179,10 @@ class TiFrame:
     time_cpu_cycles: int
     xyz: np.ndarray  # (N, 3) float64
     velocity: np.ndarray  # (N,) m/s
-    snr_db: np.ndarray | None  # (N,) or None without a side-info TLV
+    snr_db: np.ndarray | None  # (N,) or None without SNR
     noise_db: np.ndarray | None
     stream_offset: int  # byte offset of the magic word in the stream
+    demo: str = SDK_LAYOUT.demo
 
     def to_radar_points(self, timestamp: float) -> RadarPoints:
         x, y, z = self.xyz[:, 0], self.xyz[:, 1], self.xyz[:, 2]
@@ -89,11 +190,19 @@ class TiFrame:
         return radar_points_from_xyz(np.column_stack([x, -z, y]), self.velocity, power, timestamp)
 
 
+Tlv = tuple[int, int, int]  # (type, value offset in the packet, value length)
+
+
 class TlvStreamParser:
-    """Bytes in any chunking -> whole frames. ``counters``: frames, bad_packets, garbage_bytes, bad_points."""
+    """Bytes in any chunking -> whole frames. ``counters``: frames, bad_packets, unsupported_packets,
+    garbage_bytes, bad_points; ``unsupported`` names the last stream this driver could not read."""
 
     def __init__(self) -> None:
-        self.counters: dict[str, int] = {"frames": 0, "bad_packets": 0, "garbage_bytes": 0, "bad_points": 0}
+        self.counters: dict[str, int] = {
+            "frames": 0, "bad_packets": 0, "unsupported_packets": 0, "garbage_bytes": 0, "bad_points": 0,
+        }
+        self.unsupported = ""
+        self._log = RateLimitedLog(log)
         self._buffer = bytearray()
         self._offset = 0  # stream offset of _buffer[0]
         self._garbage_from: int | None = None
@@ -117,8 +226,16 @@ class TlvStreamParser:
                 result = self._packet()
             except PacketError as error:
                 count(self.counters, "bad_packets")
-                log.warning("TI mmWave packet at stream byte %d skipped: %s", self._offset, error)
+                self._log.warning("TI mmWave packet at stream byte %d skipped: %s", self._offset, error)
                 self._consume(len(MAGIC))
+                continue
+            except UnsupportedPacket as error:
+                count(self.counters, "unsupported_packets")
+                self.unsupported = error.reason
+                self._log.error("TI mmWave packet at stream byte %d not read: %s", self._offset, error,
+                                key=("unsupported", error.kind))
+                self._end_garbage()
+                self._consume(error.size)
                 continue
             if result is None:
                 return frames
@@ -149,87 +266,191 @@ class TlvStreamParser:
         self._offset += size
 
     def _packet(self) -> tuple[TiFrame, int] | None:
-        """The packet at the buffer start, None while bytes are missing; PacketError if corrupt."""
+        """The packet at the buffer start, None while bytes are missing; PacketError if no layout
+        fits it (the error is the first layout's), UnsupportedPacket if it is sound but not read."""
         buf = self._buffer
-        if len(buf) < HEADER.size:
+        inner = buf.find(MAGIC, len(MAGIC))  # the next packet's start bounds this one
+        complete = inner >= 0
+        available = inner if complete else len(buf)
+        if available < HEADER_PEEK:
+            if complete:
+                raise PacketError(f"truncated: the next magic word, at byte {self._offset + inner}, comes "
+                                  f"before the end of any header")
             return None
-        _, version, total, platform, frame_number, cycles, num_points, num_tlvs, sub_frame = HEADER.unpack_from(buf)
-        at = self._offset
-        if total < HEADER.size:
-            raise PacketError(f"totalPacketLen (byte {at + 12}) is {total}, smaller than the {HEADER.size}-byte header")
+        platform = struct.unpack_from("<I", buf, PLATFORM_OFFSET)[0] & 0xFFFF
+        layouts = [layout for layout in LAYOUTS if platform in layout.platforms] or [SDK_LAYOUT]
+        layouts += [layout for layout in LAYOUTS if layout.fallback]
+        first_error: PacketError | None = None
+        for layout in layouts:
+            try:
+                bounds = self._bounds(layout, available, complete)
+            except PacketError as error:
+                first_error = first_error or error
+                continue
+            if bounds is None:
+                return None
+            header, total, tlvs = bounds
+            return self._decode(layout, header, bytes(buf[:total]), tlvs), total
+        assert first_error is not None
+        raise first_error
+
+    def _bounds(
+        self, layout: HeaderLayout, available: int, complete: bool
+    ) -> tuple[dict[str, int], int, list[Tlv]] | None:
+        """Where the packet ends under this layout and its TLVs; None while bytes are missing."""
+        buf, at = self._buffer, self._offset
+
+        def truncated(end: int) -> PacketError:
+            return PacketError(f"truncated: the next magic word, at byte {at + available}, lies inside the "
+                               f"{end} bytes the {layout.demo} header claims")
+
+        if available < layout.size:
+            if complete:
+                raise truncated(layout.size)
+            return None
+        header = layout.unpack(buf)
+        total, num_tlvs = header["totalPacketLen"], header["numTLVs"]
+        total_at, tlvs_at = at + layout.offset("totalPacketLen"), at + layout.offset("numTLVs")
+        if total < layout.size:
+            raise PacketError(f"totalPacketLen (byte {total_at}) is {total}, smaller than the {layout.size}-byte header")
         if total > MAX_PACKET_BYTES:
-            raise PacketError(f"totalPacketLen (byte {at + 12}) is {total}, over the {MAX_PACKET_BYTES}-byte limit")
+            raise PacketError(f"totalPacketLen (byte {total_at}) is {total}, over the {MAX_PACKET_BYTES}-byte limit")
         if num_tlvs > MAX_TLVS:
-            raise PacketError(f"numTLVs (byte {at + 32}) is {num_tlvs}, over the limit of {MAX_TLVS}")
-        if num_points > MAX_POINTS:
-            raise PacketError(f"numDetectedObj (byte {at + 28}) is {num_points}, over the limit of {MAX_POINTS}")
-        inner = buf.find(MAGIC, len(MAGIC), min(len(buf), total))  # a next packet inside this one?
-        truncated = PacketError(f"truncated: the next magic word, at byte {at + inner}, lies inside the "
-                                f"{total} bytes totalPacketLen claims")
-        tlvs: list[tuple[int, int, int]] = []  # (type, value offset in packet, length)
-        pos = HEADER.size
+            raise PacketError(f"numTLVs (byte {tlvs_at}) is {num_tlvs}, over the limit of {MAX_TLVS}")
+        if layout.fallback and not num_tlvs:
+            raise PacketError(f"numTLVs (byte {tlvs_at}) is 0: too little to tell the {layout.demo} apart")
+        if header.get("numDetectedObj", 0) > MAX_POINTS:
+            raise PacketError(f"numDetectedObj (byte {at + layout.offset('numDetectedObj')}) is "
+                              f"{header['numDetectedObj']}, over the limit of {MAX_POINTS}")
+        own_header = TLV_HEADER.size if layout.tlv_length_includes_header else 0
+        tlvs: list[Tlv] = []
+        pos = layout.size
         for index in range(num_tlvs):
-            if 0 <= inner < pos + TLV_HEADER.size:
-                raise truncated
-            if len(buf) < pos + TLV_HEADER.size:
+            if available < pos + TLV_HEADER.size:
+                if complete:
+                    raise truncated(total)
                 return None
             kind, length = TLV_HEADER.unpack_from(buf, pos)
-            end = pos + TLV_HEADER.size + length
-            if 0 <= inner < end:
-                raise truncated
+            end = pos + TLV_HEADER.size + length - own_header
+            if length < own_header:
+                raise PacketError(f"TLV {index} (type {kind}) at byte {at + pos} claims {length} bytes, less than "
+                                  f"its own {own_header}-byte header")
             if end > total:
                 raise PacketError(
                     f"TLV {index} (type {kind}) at byte {at + pos} claims {length} bytes, past the packet end "
                     f"at byte {at + total} (totalPacketLen {total})"
                 )
-            tlvs.append((kind, pos + TLV_HEADER.size, length))
+            tlvs.append((kind, pos + TLV_HEADER.size, length - own_header))
             pos = end
-        if total - pos > MAX_PADDING or inner >= 0:
+        if total - pos > MAX_PADDING:
             raise PacketError(
-                f"totalPacketLen (byte {at + 12}) is {total} but the {num_tlvs} TLVs end at {pos}: the length lies "
+                f"totalPacketLen (byte {total_at}) is {total} but the {num_tlvs} TLVs end at {pos}: the length lies "
                 f"({total - pos} padding bytes; the demo pads to a multiple of {PACKET_ALIGN})"
             )
-        if len(buf) < total:
+        if available < total:
+            if complete:
+                raise truncated(total)
             return None
-        xyz, velocity, snr, noise = self._decode_tlvs(bytes(buf[:total]), tlvs, num_points)
-        frame = TiFrame(frame_number, sub_frame, version, platform, cycles, xyz, velocity, snr, noise, at)
-        return frame, total
+        return header, total, tlvs
 
-    def _decode_tlvs(
-        self, packet: bytes, tlvs: list[tuple[int, int, int]], num_points: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-        at = self._offset
+    def _decode(self, layout: HeaderLayout, header: dict[str, int], packet: bytes, tlvs: list[Tlv]) -> TiFrame:
+        """The frame of a packet whose bounds hold; UnsupportedPacket for what this driver does not read."""
+        at, total = self._offset, len(packet)
+        version, platform = header["version"], header["platform"]
+        stream = f"{layout.demo}, {describe_platform(platform)}, header version 0x{version:08X}"
+        if not layout.readable:
+            raise UnsupportedPacket("demo", f"{layout.demo} stream ({describe_platform(platform)}): this driver does not "
+                                    "read the people-counting labs; run a demo that sends TLV 1 (SDK 3.x "
+                                    "out-of-box) or 1020 (compressed point cloud)", total)
+        if layout.sdk_version and version >> 24 < FIRST_READ_SDK_MAJOR:
+            raise UnsupportedPacket(
+                "sdk", f"mmWave SDK {describe_version(version)} stream ({stream} at byte {at + layout.offset('version')}): "
+                "SDK 1.x/2.x send positions in Q format with Doppler bin indices (velocity needs the chirp "
+                "configuration), which this driver does not read; flash an SDK 3.x or later demo", total)
         values: dict[int, tuple[int, int]] = {}
         for kind, start, length in tlvs:
-            if kind in (TLV_DETECTED_POINTS, TLV_SIDE_INFO):
-                if kind in values:
-                    raise PacketError(f"TLV type {kind} appears twice (second at byte {at + start - TLV_HEADER.size})")
-                values[kind] = (start, length)
-        if TLV_DETECTED_POINTS not in values:
-            if num_points:
-                raise PacketError(
-                    f"numDetectedObj is {num_points} but there is no detected-points TLV (type 1): "
-                    "enable detected objects in the demo's guiMonitor line"
-                )
-            return np.zeros((0, 3)), np.zeros(0), None, None
+            if kind in values and kind in (TLV_DETECTED_POINTS, TLV_SIDE_INFO, TLV_COMPRESSED_POINTS):
+                raise PacketError(f"TLV type {kind} appears twice (second at byte {at + start - TLV_HEADER.size})")
+            values.setdefault(kind, (start, length))
+        num_points = header.get("numDetectedObj", 0)
+        if TLV_DETECTED_POINTS in values and TLV_COMPRESSED_POINTS in values:
+            raise PacketError(f"both a detected-points TLV (type 1) and a compressed one (type 1020), at bytes "
+                              f"{at + values[1][0] - TLV_HEADER.size} and {at + values[1020][0] - TLV_HEADER.size}")
+        if TLV_DETECTED_POINTS in values:
+            xyz, velocity, snr, noise = self._points(packet, values, num_points)
+        elif TLV_COMPRESSED_POINTS in values:
+            xyz, velocity, snr, noise = self._compressed_points(packet, values[TLV_COMPRESSED_POINTS])
+        elif num_points:
+            raise self._no_points(stream, values, num_points, total)
+        else:
+            xyz, velocity, snr, noise = np.zeros((0, 3)), np.zeros(0), None, None
+        return TiFrame(header["frameNumber"], header.get("subFrameNumber", 0), version, platform,
+                       header.get("timeCpuCycles", 0), xyz, velocity, snr, noise, at, layout.demo)
+
+    def _no_points(self, stream: str, values: dict[int, tuple[int, int]], num_points: int, total: int) -> Exception:
+        """Why a frame that says it has points carries none this driver reads."""
+        kinds = sorted(values)
+        named = [f"{kind} ({POINT_TLVS_NOT_READ[kind]})" for kind in kinds if kind in POINT_TLVS_NOT_READ]
+        if named:
+            return UnsupportedPacket("tlv", f"{stream}: its points come as TLV {', '.join(named)}, which this driver does "
+                                     "not read (it reads TLV 1 and 1020)", total)
+        if set(kinds) <= OUT_OF_BOX_TLVS:
+            return PacketError(f"numDetectedObj is {num_points} but there is no detected-points TLV (type 1; TLVs "
+                               f"present: {kinds or 'none'}): the out-of-box demo sends it when the first field of "
+                               "its guiMonitor line is 1")
+        return UnsupportedPacket("tlv", f"{stream}: numDetectedObj is {num_points} but none of its TLVs (types {kinds}) "
+                                 "carries points this driver reads (TLV 1 or 1020)", total)
+
+    def _points(
+        self, packet: bytes, values: dict[int, tuple[int, int]], num_points: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         points = self._array(packet, values[TLV_DETECTED_POINTS], POINT_DTYPE, num_points, TLV_DETECTED_POINTS)
         side = None
         if TLV_SIDE_INFO in values:
             side = self._array(packet, values[TLV_SIDE_INFO], SIDE_INFO_DTYPE, num_points, TLV_SIDE_INFO)
         xyz = np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
-        velocity = points["velocity"].astype(np.float64)
+        keep = self._plausible(xyz, points["velocity"].astype(np.float64), values[TLV_DETECTED_POINTS][0],
+                               POINT_DTYPE.itemsize)
+        snr = side["snr"][keep] * 0.1 if side is not None else None
+        noise = side["noise"][keep] * 0.1 if side is not None else None
+        return xyz[keep], points["velocity"][keep].astype(np.float64), snr, noise
+
+    def _compressed_points(
+        self, packet: bytes, where: tuple[int, int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, None]:
+        start, length = where
+        points_bytes = length - POINT_UNIT_DTYPE.itemsize
+        if points_bytes < 0 or points_bytes % COMPRESSED_POINT_DTYPE.itemsize:
+            raise PacketError(
+                f"TLV type {TLV_COMPRESSED_POINTS} at byte {self._offset + start - TLV_HEADER.size} has {length} bytes: "
+                f"not its {POINT_UNIT_DTYPE.itemsize}-byte units plus whole {COMPRESSED_POINT_DTYPE.itemsize}-byte points"
+            )
+        unit = np.frombuffer(packet, POINT_UNIT_DTYPE, count=1, offset=start)[0].astype(
+            [(name, np.float64) for name in POINT_UNIT_DTYPE.names])
+        points = np.frombuffer(packet, COMPRESSED_POINT_DTYPE, count=points_bytes // COMPRESSED_POINT_DTYPE.itemsize,
+                               offset=start + POINT_UNIT_DTYPE.itemsize)
         with np.errstate(invalid="ignore", over="ignore"):
-            finite = (np.isfinite(xyz).all(axis=1) & np.isfinite(velocity)
-                      & (np.linalg.norm(xyz, axis=1) <= MAX_RANGE_M) & (np.abs(velocity) <= MAX_SPEED_MPS))
-        if not finite.all():
-            bad = np.flatnonzero(~finite)
+            r = points["range"] * unit["range"]
+            azimuth, elevation = points["azimuth"] * unit["azimuth"], points["elevation"] * unit["elevation"]
+            xyz = np.column_stack([r * np.cos(elevation) * np.sin(azimuth), r * np.cos(elevation) * np.cos(azimuth),
+                                   r * np.sin(elevation)])
+            velocity = points["doppler"] * unit["doppler"]
+        keep = self._plausible(xyz, velocity, start + POINT_UNIT_DTYPE.itemsize, COMPRESSED_POINT_DTYPE.itemsize)
+        return xyz[keep], velocity[keep], (points["snr"] * unit["snr"])[keep], None
+
+    def _plausible(self, xyz: np.ndarray, velocity: np.ndarray, first_point_at: int, point_size: int) -> np.ndarray:
+        """Which points to keep: finite, within range and speed (a corrupted float or unit is counted)."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            keep = (np.isfinite(xyz).all(axis=1) & np.isfinite(velocity)
+                    & (np.linalg.norm(xyz, axis=1) <= MAX_RANGE_M) & (np.abs(velocity) <= MAX_SPEED_MPS))
+        if not keep.all():
+            bad = np.flatnonzero(~keep)
             count(self.counters, "bad_points", len(bad))
-            first = at + values[TLV_DETECTED_POINTS][0] + int(bad[0]) * POINT_DTYPE.itemsize
-            log.warning("TI mmWave packet at stream byte %d: %d points with NaN/inf or impossible fields skipped "
-                        "(beyond %g m or %g m/s; first at byte %d)", at, len(bad), MAX_RANGE_M, MAX_SPEED_MPS, first)
-        snr = side["snr"][finite] * 0.1 if side is not None else None
-        noise = side["noise"][finite] * 0.1 if side is not None else None
-        return xyz[finite], velocity[finite], snr, noise
+            self._log.warning(
+                "TI mmWave packet at stream byte %d: %d points with NaN/inf or impossible fields skipped "
+                "(beyond %g m or %g m/s; first at byte %d)", self._offset, len(bad), MAX_RANGE_M, MAX_SPEED_MPS,
+                self._offset + first_point_at + int(bad[0]) * point_size)
+        return keep
 
     def _array(self, packet: bytes, where: tuple[int, int], dtype: np.dtype, num_points: int, kind: int) -> np.ndarray:
         start, length = where
@@ -267,9 +488,9 @@ def encode_ti_frame(
         tlvs.append((TLV_SIDE_INFO, side.tobytes()))
     tlvs += list(extra_tlvs)
     body = b"".join(TLV_HEADER.pack(kind, len(value)) + value for kind, value in tlvs)
-    total = -(-(HEADER.size + len(body)) // PACKET_ALIGN) * PACKET_ALIGN
-    header = HEADER.pack(
-        MAGIC, DEFAULT_VERSION, total, DEFAULT_PLATFORM, frame_number, time_cpu_cycles, n, len(tlvs), sub_frame
+    total = -(-(SDK_LAYOUT.size + len(body)) // PACKET_ALIGN) * PACKET_ALIGN
+    header = MAGIC + SDK_LAYOUT.struct.pack(
+        DEFAULT_VERSION, total, DEFAULT_PLATFORM, frame_number, time_cpu_cycles, n, len(tlvs), sub_frame
     )
     return (header + body).ljust(total, b"\x00")
 
@@ -347,8 +568,17 @@ class TiMmwaveSerial:
         if readings:
             self._watch.heard()
         else:
-            self._watch.check()
+            self._check_silence()
         return readings
+
+    def _check_silence(self) -> None:
+        """A silent radar is lost; one that talks in a format we do not read is lost for that reason."""
+        try:
+            self._watch.check()
+        except SourceError as error:
+            if self.parser.unsupported:
+                raise SourceError(f"{error.reason}: it sends {self.parser.unsupported}") from None
+            raise
 
     def close(self) -> None:
         if self.serial is not None:
