@@ -141,7 +141,9 @@ def test_zenoh_router_examples_are_valid_zenoh_configs_with_tls_and_access_contr
 
 def test_autopilot_parameter_files_set_the_obstacle_feed_up() -> None:
     params = {}
-    for number, line in enumerate((REPO / "deploy/autopilot/ardupilot-rover-boat.parm").read_text().splitlines(), 1):
+    steps = ("ardupilot-rover-boat.parm", "ardupilot-rover-boat-after-reboot.parm")  # loaded in this order
+    lines = [line for step in steps for line in (REPO / "deploy/autopilot" / step).read_text().splitlines()]
+    for number, line in enumerate(lines, 1):
         if line.strip() and not line.startswith("#"):
             name, value = line.split()
             assert re.fullmatch(r"[A-Z][A-Z0-9_]*", name), f"line {number}: {line!r}"
