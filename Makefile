@@ -31,10 +31,19 @@ $(VENV)/.system-deps: $(VENV)/bin/python
 	else echo "note: systemd-analyze is missing (install the systemd package) - the unit tests will say so"; fi
 	@if command -v systemd-analyze >/dev/null; then touch $@; fi
 
+# Chromium for the crew page's browser test (tests/test_dashboards.py), the same way: installed when
+# missing and we are root, else a note; the test skips and says why when /usr/bin/chromium is absent.
+$(VENV)/.browser-deps: $(VENV)/bin/python
+	@if [ -x /usr/bin/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; \
+	else echo "note: chromium is missing (apt-get install chromium) - the crew page browser test will skip"; fi
+	@if [ -x /usr/bin/chromium ]; then touch $@; fi
+
 run: install-runtime
 	$(VENV)/bin/usv-edge run
 
-test: install-all $(VENV)/.system-deps
+test: install-all $(VENV)/.system-deps $(VENV)/.browser-deps
 	$(PY) -m pytest -q
 
 clean:

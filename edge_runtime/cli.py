@@ -8,10 +8,12 @@ from collections.abc import Sequence
 from edge_runtime import bench as bench_command
 from edge_runtime import run as run_command
 from edge_runtime import watch as watch_command
+from edge_runtime.dashboards import command as foxglove_command
+from edge_runtime.recording import commands as recording_commands
 from edge_runtime.cli_support import build_parser as build_command_parser
 from edge_runtime.cli_support import run_parsed
 
-COMMANDS = (run_command, watch_command, bench_command)
+COMMANDS = (run_command, watch_command, foxglove_command, recording_commands, bench_command)
 
 
 def build_parser():

@@ -27,7 +27,7 @@ from typing import Annotated, Any
 DEFAULT_CONFIG = Path(__file__).parent / "config" / "default.toml"
 DEFAULT_ORIGIN = "<embedded default>"
 BUNDLED_MODEL = Path(__file__).parent / "models" / "asy-vrnet-nano-synthetic.onnx"
-COMBINED_DRIVERS = ("sim", "replay")  # one source delivers camera and radar together
+COMBINED_DRIVERS = ("sim", "replay", "mcap")  # one source delivers camera and radar together
 
 
 class ConfigError(ValueError):
@@ -162,6 +162,16 @@ class ReplayOptions:
 
 
 @dataclass(frozen=True)
+class McapOptions:
+    """A usv-edge MCAP recording played back, camera and radar together (``usv-edge record``)."""
+
+    path: PathText  # one .mcap file or a folder of them (played in name order)
+    rate_hz: Annotated[float, at_least(0)]  # 0 = at the recorded capture times (scaled by speed)
+    speed: Positive
+    loop: bool
+
+
+@dataclass(frozen=True)
 class OpenCVOptions:
     source: str  # V4L2 index ("0") or device path, video file, RTSP/HTTP URL, or a GStreamer pipeline
     backend: Annotated[str, one_of("auto", "v4l2", "gstreamer", "ffmpeg")]
@@ -172,7 +182,7 @@ class OpenCVOptions:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    driver: Annotated[str, one_of("sim", "replay", "opencv", "none")]
+    driver: Annotated[str, one_of("sim", "replay", "mcap", "opencv", "none")]
     width: Annotated[int, between(16, 8192, "an integer")]  # frames are delivered at this size
     height: Annotated[int, between(16, 8192, "an integer")]
     hfov_deg: Annotated[float, between(1, 179)]
@@ -181,6 +191,7 @@ class CameraConfig:
     calib: PathText  # "" = from the driver (sim rig, replay calib files); else a WaterScenes calib txt
     sim: SimOptions
     replay: ReplayOptions
+    mcap: McapOptions
     opencv: OpenCVOptions
 
 
@@ -212,7 +223,7 @@ class Ars548Options:
 
 @dataclass(frozen=True)
 class RadarConfig:
-    driver: Annotated[str, one_of("sim", "replay", "radar_csv", "ti_mmwave", "ars548", "none")]
+    driver: Annotated[str, one_of("sim", "replay", "mcap", "radar_csv", "ti_mmwave", "ars548", "none")]
     max_points: Annotated[int, between(1, 100_000, "an integer")]  # per frame; more are dropped and counted
     radar_csv: RadarCsvOptions
     ti_mmwave: TiMmwaveOptions
@@ -270,6 +281,35 @@ class MavlinkConfig:
 
 
 @dataclass(frozen=True)
+class DashboardConfig:
+    """The Foxglove WebSocket server and the crew web page (one optional process, only subscribing)."""
+
+    enabled: bool
+    foxglove_host: str  # address the Foxglove WebSocket server binds
+    foxglove_port: Annotated[int, between(0, 65535, "an integer")]  # 0 = no Foxglove server
+    tls_cert: PathText  # PEM certificate and PKCS#8 key: both set = wss:// only; "" = plain ws://
+    tls_key: PathText
+    web_host: str  # address the crew page binds
+    web_port: Annotated[int, between(0, 65535, "an integer")]  # 0 = no crew page
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """The MCAP voyage recorder (one optional process, only subscribing and reading the rings)."""
+
+    enabled: bool
+    out: PathText  # the folder of the recording's files
+    camera_hz: Annotated[float, between(0, 30)]  # raw camera frames recorded per second as JPEG; 0 = none
+    jpeg_quality: Annotated[int, between(10, 100, "an integer")]
+    radar: bool  # full radar point sets
+    file_mb: Annotated[float, at_least(1)]  # a file is closed and the next begun at this size ...
+    file_s: Annotated[float, at_least(1)]  # ... or after this long
+    budget_mb: Annotated[float, at_least(1)]  # all files together; the oldest is removed first
+    min_free_mb: Annotated[float, at_least(0)]  # less free on the disk: stop writing (degraded), never crash
+    flush_s: Annotated[float, between(0.1, 60)]  # a chunk ends at least this often: what a kill can lose
+
+
+@dataclass(frozen=True)
 class SupervisorConfig:
     restart_backoff_s: Annotated[float, up_to(60)]
     max_backoff_s: Annotated[float, up_to(600)]
@@ -287,6 +327,8 @@ class RuntimeConfig:
     grid: GridConfig
     outputs: OutputsConfig
     mavlink: MavlinkConfig
+    dashboard: DashboardConfig
+    recorder: RecorderConfig
     supervisor: SupervisorConfig
     origin: str = DEFAULT_ORIGIN  # the file it came from, for messages; not a TOML key
 
@@ -450,6 +492,10 @@ def _check_combinations(config: RuntimeConfig, origin: str) -> None:
              f'got "{camera}"')
     if camera == "replay" and not config.camera.replay.path:
         fail("camera.replay.path", 'required by camera.driver = "replay": the WaterScenes folder to play')
+    if camera == "mcap" and not config.camera.mcap.path:
+        fail("camera.mcap.path", 'required by camera.driver = "mcap": the .mcap file or folder to play')
+    if bool(config.dashboard.tls_cert) != bool(config.dashboard.tls_key):
+        fail("dashboard.tls_key", "tls_cert and tls_key go together: set both (wss://) or neither (ws://)")
     if radar == "radar_csv" and not config.radar.radar_csv.path:
         fail("radar.radar_csv.path", 'required by radar.driver = "radar_csv": the folder holding radar/*.csv')
     if camera == "sim" and config.camera.sim.conditions:

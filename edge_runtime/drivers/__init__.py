@@ -21,6 +21,7 @@ __all__ = ["DRIVERS", "SensorReading", "Source", "SourceError", "build_source"]
 DRIVERS: dict[str, tuple[str, str]] = {
     "sim": ("edge_runtime.drivers.sim", "SimSource"),
     "replay": ("edge_runtime.drivers.replay", "ReplaySource"),
+    "mcap": ("edge_runtime.drivers.mcap", "McapSource"),
     "opencv": ("edge_runtime.drivers.camera", "OpenCvCamera"),
     "radar_csv": ("edge_runtime.drivers.radar_csv", "RadarCsvReplay"),
     "ti_mmwave": ("edge_runtime.drivers.ti_mmwave", "TiMmwaveSerial"),

@@ -57,6 +57,10 @@ def check_files(config: RuntimeConfig) -> None:
     needed: list[tuple[str, str, bool]] = []  # (dotted field, path, is a folder)
     if config.camera.driver == "replay":
         needed.append(("camera.replay.path", config.camera.replay.path, True))
+    if config.camera.driver == "mcap":
+        path = Path(config.camera.mcap.path)
+        if not (path.is_file() or path.is_dir()):
+            raise StartupError(f"{config.origin}: camera.mcap.path: {path}: no such file or folder")
     if config.radar.driver == "radar_csv":
         needed.append(("radar.radar_csv.path", config.radar.radar_csv.path, True))
     for dotted, text, folder in needed:

@@ -51,6 +51,9 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("perception", "edge_runtime.perception.process:main", True, lambda c: True),
     ProcessSpec("publisher", "edge_runtime.outputs.publisher:main", True, lambda c: True),
     ProcessSpec("mavlink", "edge_runtime.mavlink.bridge:main", False, lambda c: c.mavlink.enabled),
+    # views and records of what the others publish: they only subscribe, perception never waits for them
+    ProcessSpec("dashboard", "edge_runtime.dashboards.process:main", False, lambda c: c.dashboard.enabled),
+    ProcessSpec("recorder", "edge_runtime.recording.recorder:main", False, lambda c: c.recorder.enabled),
 )
 
 
