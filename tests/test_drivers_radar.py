@@ -554,8 +554,8 @@ LOCAL = {"lo": ipaddress.IPv4Interface("127.0.0.1/8"), "eth0": ipaddress.IPv4Int
     ("eth0", "10.13.1.113", "192.168.1.20", "eth0 (192.168.1.20), as configured"),
     ("10.13.1.166", "", "10.13.1.166", "eth1 (10.13.1.166), as configured"),
     ("0.0.0.0", "10.13.1.113", "0.0.0.0", "0.0.0.0 as configured: the kernel picks"),
-    ("", "172.16.0.5", "0.0.0.0", "0.0.0.0: no interface is on the subnet of sensor_address 172.16.0.5 (lo 127.0.0.1/8, "
-                                  "eth0 192.168.1.20/24, eth1 10.13.1.166/24), so the kernel picks"),
+    ("", "172.16.0.5", "0.0.0.0", "0.0.0.0: no interface is on the subnet of sensor_address 172.16.0.5 "
+                                  "(lo 127.0.0.1/8, eth0 192.168.1.20/24, eth1 10.13.1.166/24), so the kernel picks"),
     ("", "", "0.0.0.0", "0.0.0.0: neither interface nor sensor_address is set"),
 ], ids=["radar-subnet", "by-name", "by-address", "explicit-any", "no-subnet-match", "nothing-known"])
 def test_ars548_interface_is_the_one_facing_the_radar(interface, sensor_address, address, why) -> None:

@@ -357,7 +357,12 @@ def test_ars548_datagram_keeps_std_invalid_detections_and_drops_invalid_ones() -
     header = struct.pack(">H", 0x0064)            # 0   ServiceID
     header += struct.pack(">H", 336)              # 2   MethodID: DetectionList
     header += struct.pack(">I", 35328)            # 4   PayloadLength: the bytes after these 8
-    header += struct.pack(">HHBBBB", 0, 1, 1, 1, 2, 0)  # 8 ClientID, SessionID, Protocol/InterfaceVersion, MessageType, ReturnCode
+    header += struct.pack(">H", 0)                # 8   ClientID
+    header += struct.pack(">H", 1)                # 10  SessionID
+    header += struct.pack(">B", 1)                # 12  ProtocolVersion
+    header += struct.pack(">B", 1)                # 13  InterfaceVersion
+    header += struct.pack(">B", 2)                # 14  MessageType
+    header += struct.pack(">B", 0)                # 15  ReturnCode
     header += struct.pack(">Q", 0)                # 16  CRC
     header += struct.pack(">I", 35312)            # 24  Length
     header += struct.pack(">I", 4242)             # 28  SQC

@@ -3,9 +3,9 @@
 Every TI demo starts a packet with the magic word ``02 01 04 03 06 05 08 07`` and a little-endian
 header, but the header's size and field order differ between demos. The parser tries the known
 layouts (``LAYOUTS``) and keeps the one whose TLV chain ends where the packet's own length says;
-then the header version and the TLV types decide what it reads. The xWR14xx and xWR6844 layouts are taken by the platform field alone; the people-counting
-layouts only when the SDK layout does not fit and they hold at least one TLV. All integers
-little-endian; offsets from the magic word:
+then the header version and the TLV types decide what it reads. The xWR14xx and xWR6844 layouts
+are taken by the platform field alone; the people-counting layouts only when the SDK layout does
+not fit and they hold at least one TLV. All integers little-endian; offsets from the magic word:
 
 | demo | header | TLV length | read |
 | --- | --- | --- | --- |
@@ -105,12 +105,12 @@ class HeaderLayout:
     fallback: bool = False  # tried when the SDK layout does not fit, and only with at least one TLV
 
     @cached_property
-    def struct(self) -> struct.Struct:
+    def codec(self) -> struct.Struct:
         return struct.Struct("<" + "".join(code for _, code in self.fields))
 
     @cached_property
     def size(self) -> int:
-        return len(MAGIC) + self.struct.size
+        return len(MAGIC) + self.codec.size
 
     def offset(self, name: str) -> int:
         """Byte offset of a header field from the magic word (for messages)."""
@@ -118,7 +118,7 @@ class HeaderLayout:
         return len(MAGIC) + struct.calcsize("<" + "".join(code for _, code in self.fields[: names.index(name)]))
 
     def unpack(self, buf: bytes | bytearray) -> dict[str, int]:
-        values = self.struct.unpack_from(buf, len(MAGIC))
+        values = self.codec.unpack_from(buf, len(MAGIC))
         return dict(zip((field for field, _ in self.fields), values))
 
 
@@ -312,7 +312,8 @@ class TlvStreamParser:
         total, num_tlvs = header["totalPacketLen"], header["numTLVs"]
         total_at, tlvs_at = at + layout.offset("totalPacketLen"), at + layout.offset("numTLVs")
         if total < layout.size:
-            raise PacketError(f"totalPacketLen (byte {total_at}) is {total}, smaller than the {layout.size}-byte header")
+            raise PacketError(f"totalPacketLen (byte {total_at}) is {total}, smaller than the "
+                              f"{layout.size}-byte header")
         if total > MAX_PACKET_BYTES:
             raise PacketError(f"totalPacketLen (byte {total_at}) is {total}, over the {MAX_PACKET_BYTES}-byte limit")
         if num_tlvs > MAX_TLVS:
@@ -359,12 +360,13 @@ class TlvStreamParser:
         version, platform = header["version"], header["platform"]
         stream = f"{layout.demo}, {describe_platform(platform)}, header version 0x{version:08X}"
         if not layout.readable:
-            raise UnsupportedPacket("demo", f"{layout.demo} stream ({describe_platform(platform)}): this driver does not "
-                                    "read the people-counting labs; run a demo that sends TLV 1 (SDK 3.x "
+            raise UnsupportedPacket("demo", f"{layout.demo} stream ({describe_platform(platform)}): this driver "
+                                    "does not read the people-counting labs; run a demo that sends TLV 1 (SDK 3.x "
                                     "out-of-box) or 1020 (compressed point cloud)", total)
         if layout.sdk_version and version >> 24 < FIRST_READ_SDK_MAJOR:
+            version_at = at + layout.offset("version")
             raise UnsupportedPacket(
-                "sdk", f"mmWave SDK {describe_version(version)} stream ({stream} at byte {at + layout.offset('version')}): "
+                "sdk", f"mmWave SDK {describe_version(version)} stream ({stream} at byte {version_at}): "
                 "SDK 1.x/2.x send positions in Q format with Doppler bin indices (velocity needs the chirp "
                 "configuration), which this driver does not read; flash an SDK 3.x or later demo", total)
         values: dict[int, tuple[int, int]] = {}
@@ -392,14 +394,14 @@ class TlvStreamParser:
         kinds = sorted(values)
         named = [f"{kind} ({POINT_TLVS_NOT_READ[kind]})" for kind in kinds if kind in POINT_TLVS_NOT_READ]
         if named:
-            return UnsupportedPacket("tlv", f"{stream}: its points come as TLV {', '.join(named)}, which this driver does "
-                                     "not read (it reads TLV 1 and 1020)", total)
+            return UnsupportedPacket("tlv", f"{stream}: its points come as TLV {', '.join(named)}, which this "
+                                     "driver does not read (it reads TLV 1 and 1020)", total)
         if set(kinds) <= OUT_OF_BOX_TLVS:
             return PacketError(f"numDetectedObj is {num_points} but there is no detected-points TLV (type 1; TLVs "
                                f"present: {kinds or 'none'}): the out-of-box demo sends it when the first field of "
                                "its guiMonitor line is 1")
-        return UnsupportedPacket("tlv", f"{stream}: numDetectedObj is {num_points} but none of its TLVs (types {kinds}) "
-                                 "carries points this driver reads (TLV 1 or 1020)", total)
+        return UnsupportedPacket("tlv", f"{stream}: numDetectedObj is {num_points} but none of its TLVs (types "
+                                 f"{kinds}) carries points this driver reads (TLV 1 or 1020)", total)
 
     def _points(
         self, packet: bytes, values: dict[int, tuple[int, int]], num_points: int
@@ -422,8 +424,9 @@ class TlvStreamParser:
         points_bytes = length - POINT_UNIT_DTYPE.itemsize
         if points_bytes < 0 or points_bytes % COMPRESSED_POINT_DTYPE.itemsize:
             raise PacketError(
-                f"TLV type {TLV_COMPRESSED_POINTS} at byte {self._offset + start - TLV_HEADER.size} has {length} bytes: "
-                f"not its {POINT_UNIT_DTYPE.itemsize}-byte units plus whole {COMPRESSED_POINT_DTYPE.itemsize}-byte points"
+                f"TLV type {TLV_COMPRESSED_POINTS} at byte {self._offset + start - TLV_HEADER.size} has {length} "
+                f"bytes: not its {POINT_UNIT_DTYPE.itemsize}-byte units plus whole "
+                f"{COMPRESSED_POINT_DTYPE.itemsize}-byte points"
             )
         unit = np.frombuffer(packet, POINT_UNIT_DTYPE, count=1, offset=start)[0].astype(
             [(name, np.float64) for name in POINT_UNIT_DTYPE.names])
@@ -489,7 +492,7 @@ def encode_ti_frame(
     tlvs += list(extra_tlvs)
     body = b"".join(TLV_HEADER.pack(kind, len(value)) + value for kind, value in tlvs)
     total = -(-(SDK_LAYOUT.size + len(body)) // PACKET_ALIGN) * PACKET_ALIGN
-    header = MAGIC + SDK_LAYOUT.struct.pack(
+    header = MAGIC + SDK_LAYOUT.codec.pack(
         DEFAULT_VERSION, total, DEFAULT_PLATFORM, frame_number, time_cpu_cycles, n, len(tlvs), sub_frame
     )
     return (header + body).ljust(total, b"\x00")
