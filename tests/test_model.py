@@ -194,8 +194,40 @@ def test_bad_inputs_get_clear_errors(nano: torch.nn.Module, image_shape, radar_s
         ({"name": "asy-vrnet-nano", "use_rimm": False}, TypeError, "use_rim"),
         ({"name": "asy-vrnet-nano", "fusion": "sum"}, ValueError, "aff, concat"),
         ({"name": "asy-vrnet-nano", "num_classes": 0}, ValueError, "num_classes"),
+        ({"name": "asy-vrnet-nano", "radar_attention_stride": 3}, ValueError, "1, 2, 4, 8"),
+        ({"name": "asy-vrnet-nano", "mlp_activation": "relu"}, ValueError, "gelu, gelu-tanh, quick-gelu"),
     ],
 )
 def test_bad_configuration_is_refused_with_the_valid_choices(kwargs, error, message: str) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(error, match=message):
         build_model(**kwargs)
+
+
+@pytest.mark.parametrize("options", [{"radar_attention_stride": 4}, {"mlp_activation": "quick-gelu"},
+                                     {"mlp_activation": "gelu-tanh"}])
+def test_speed_options_keep_the_parameters_and_change_the_function(options: dict) -> None:
+    """Same parameters as the paper-faithful model (its weights load), different outputs (layer scale
+    1, so that the blocks' MLPs are not scaled down to nothing)."""
+    nano = build_model("asy-vrnet-nano", seed=0, layer_scale=1.0).eval()
+    variant = build_model("asy-vrnet-nano", seed=1, layer_scale=1.0, **options).eval()
+    assert nano.config.paper_faithful and not variant.config.paper_faithful
+    variant.load_state_dict(nano.state_dict())
+    image, radar = inputs(1, 64, 96)
+    with torch.no_grad():
+        ours, faithful = variant(image, radar), nano(image, radar)
+    assert_output_shapes(ours, 1, 64, 96, 7, 9)
+    assert not torch.allclose(ours.segmentation, faithful.segmentation)
+
+
+def test_coarse_radar_attention_keeps_a_lone_return_and_runs_on_the_pooled_map() -> None:
+    from training.model.deform import DeformableSpatialAttention
+
+    attention = DeformableSpatialAttention(stride=4).eval()
+    radar = torch.zeros(1, 4, 32, 32)
+    radar[0, :, 13, 6] = 5.0  # one return: the max of its 4x4 cell keeps it in the summary
+    seen: list[torch.Size] = []
+    attention.conv.register_forward_hook(lambda module, args, out: seen.append(args[0].shape))
+    with torch.no_grad():
+        out = attention(radar)
+    assert seen == [torch.Size([1, 2, 8, 8])] and out.shape == radar.shape
+    assert out[0, 0, 13, 6] != 0 and torch.count_nonzero(out) == 4

@@ -23,6 +23,17 @@ def positive_int(text: str) -> int:
     return int(text)
 
 
+def model_option(text: str) -> tuple[str, object]:
+    """KEY=VALUE with a TOML value (a bare word is a string), as ``--set`` takes them."""
+    from training.engine.config import ConfigError, parse_assignment
+
+    try:
+        _, key, value = parse_assignment(f"model.{text}")
+    except ConfigError:
+        raise argparse.ArgumentTypeError(f"{text!r}: write KEY=VALUE, e.g. radar_attention_stride=4") from None
+    return key, value
+
+
 def points(text: str) -> float:
     try:
         value = float(text)
@@ -108,6 +119,9 @@ examples:
     parser.add_argument("--data-seed", type=int, default=None, metavar="S",
                         help="seed of the synthetic training data (usv-train synth --seed), recorded in the metadata")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="initialisation seed with --untrained (default 0)")
+    parser.add_argument("--option", action="append", default=[], type=model_option, metavar="KEY=VALUE",
+                        help="with --untrained, a model option (a ModelConfig field), e.g. radar_attention_stride=4 "
+                             "or mlp_activation=quick-gelu; repeat for several")
     parser.add_argument("--deform-op", choices=ONNX_DEFORM_OPS, default=ONNX_DEFORM_OPS[0],
                         help="how the radar attention's deformable conv is written: DeformConv, one fast op that "
                              "needs onnxruntime >= 1.25 (default), or GridSample, plain ops for older onnxruntime "
@@ -232,6 +246,7 @@ def run_export(args: argparse.Namespace) -> int:
                                        data_seed=args.data_seed, **verify_options)
         else:
             result = export_untrained(args.untrained, args.out, input_size=args.size or (320, 320), seed=args.seed,
+                                      switches=dict(args.option),
                                       **verify_options)
     except VerificationError as error:
         print(f"usv-train export: FAILED: {error}", file=sys.stderr)

@@ -147,13 +147,16 @@ def build_metadata(
     )
 
 
-def untrained_network(name: str, input_size: tuple[int, int], seed: int) -> tuple[nn.Module, CheckpointInfo]:
-    """A randomly initialised model (seeded, global RNG untouched) and the info a checkpoint would
-    give: for timing and for tests before any training has run."""
+def untrained_network(
+    name: str, input_size: tuple[int, int], seed: int, switches: dict[str, Any] | None = None
+) -> tuple[nn.Module, CheckpointInfo]:
+    """A randomly initialised model (seeded, global RNG untouched; ``switches``: ModelConfig fields)
+    and the info a checkpoint would give: for timing and for tests before any training has run."""
     from training.engine.checkpoint import build_model_from_config
     from training.engine.config import DataSection, ExperimentConfig, ModelSection, revp_config
 
-    config = ExperimentConfig(model=ModelSection(name=name), data=DataSection(input_size=tuple(input_size)))
+    config = ExperimentConfig(model=ModelSection(name=name, switches=dict(switches or {})),
+                              data=DataSection(input_size=tuple(input_size)))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         network = build_model_from_config(config).eval()
@@ -364,10 +367,11 @@ def export_checkpoint(
 
 
 def export_untrained(
-    name: str, out: Path, *, input_size: tuple[int, int] = (320, 320), seed: int = 0, **verify_options: Any
+    name: str, out: Path, *, input_size: tuple[int, int] = (320, 320), seed: int = 0,
+    switches: dict[str, Any] | None = None, **verify_options: Any
 ) -> ExportResult:
     """Export a randomly initialised ``name`` (see ``untrained_network``), verified like any export."""
-    network, info = untrained_network(name, input_size, seed)
+    network, info = untrained_network(name, input_size, seed, switches)
     metadata = build_metadata(info, {"checkpoint": None, "untrained": True, "init_seed": seed},
                               model_version=f"untrained-seed{seed}")
     return export_verified(network, metadata, out, **verify_options)

@@ -35,8 +35,8 @@ class RadarInputAttention(nn.Sequential):
     """Channel attention (ECA) then spatial attention (deformable conv) on the REVP map, before the
     first Point Reducer: weights down multipath and surface clutter (paper, feature preparation)."""
 
-    def __init__(self, channels: int) -> None:
-        super().__init__(ECA(channels), DeformableSpatialAttention())
+    def __init__(self, channels: int, stride: int = 1) -> None:
+        super().__init__(ECA(channels), DeformableSpatialAttention(stride=stride))
 
 
 class VRCoCBranch(nn.Module):
@@ -60,6 +60,7 @@ class VRCoCBranch(nn.Module):
                 config.proposals,
                 config.mlp_ratios[i],
                 config.layer_scale,
+                config.mlp_activation,
             )
             for i in range(4)
         )
@@ -95,7 +96,7 @@ class VRCoC(nn.Module):
         if config.uses_radar:
             self.radar_stem = Pointwise(config.radar_channels, config.radar_channels)
             if config.radar_attention:
-                self.radar_attention = RadarInputAttention(config.radar_channels)
+                self.radar_attention = RadarInputAttention(config.radar_channels, config.radar_attention_stride)
             self.radar_branch = VRCoCBranch(config.radar_channels + POSITION_CHANNELS, config)
             pairs = [(config.image_channels, config.radar_channels), *((d, d) for d in config.dims)]
             self.fusion.extend(

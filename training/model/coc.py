@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from training.model.config import MlpActivation
+
 
 def adaptive_pool_matrix(in_size: int, out_size: int, *, dtype: torch.dtype, device: torch.device) -> Tensor:
     """(out_size, in_size) rows averaging adaptive_avg_pool1d's windows [floor(i n / m), ceil((i + 1) n / m)).
@@ -183,15 +185,34 @@ class ContextCluster(nn.Module):
         return torch.sigmoid(logits).view(regions, per_region, heads, proposals)
 
 
+class QuickGELU(nn.Module):
+    """x * sigmoid(1.702 x), GELU's sigmoid approximation: onnxruntime fuses the pattern into one
+    QuickGelu node, where exact GELU is one Gelu node of erf."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * torch.sigmoid(1.702 * x)
+
+
+def mlp_activation(kind: MlpActivation) -> nn.Module:
+    if kind is MlpActivation.QUICK_GELU:
+        return QuickGELU()
+    return nn.GELU(approximate="tanh" if kind is MlpActivation.GELU_TANH else "none")
+
+
 class ContextClusterBlock(nn.Module):
     """x + ls * CoC(GN(x)), then x + ls * MLP(GN(x)), on tokens: one block of a VRCoC stage or FPN level."""
 
-    def __init__(self, dim: int, heads: int, head_dim: int, mlp_ratio: int, layer_scale: float) -> None:
+    def __init__(
+        self, dim: int, heads: int, head_dim: int, mlp_ratio: int, layer_scale: float,
+        activation: MlpActivation = MlpActivation.GELU,
+    ) -> None:
         super().__init__()
         self.norm1 = TokenGroupNorm(dim)
         self.cluster = ContextCluster(dim, heads, head_dim)
         self.norm2 = TokenGroupNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, dim * mlp_ratio), nn.GELU(), nn.Linear(dim * mlp_ratio, dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, dim * mlp_ratio), mlp_activation(activation), nn.Linear(dim * mlp_ratio, dim)
+        )
         self.scale1 = nn.Parameter(torch.full((dim,), layer_scale))
         self.scale2 = nn.Parameter(torch.full((dim,), layer_scale))
 
@@ -219,11 +240,12 @@ class ContextClusterStage(nn.Module):
         proposals: int,
         mlp_ratio: int,
         layer_scale: float,
+        activation: MlpActivation = MlpActivation.GELU,
     ) -> None:
         super().__init__()
         self.fold, self.proposals = fold, proposals
         self.blocks = nn.ModuleList(
-            ContextClusterBlock(dim, heads, head_dim, mlp_ratio, layer_scale) for _ in range(depth)
+            ContextClusterBlock(dim, heads, head_dim, mlp_ratio, layer_scale, activation) for _ in range(depth)
         )
 
     def forward(self, x: Tensor) -> Tensor:

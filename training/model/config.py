@@ -1,7 +1,7 @@
 """Typed configuration of ASY-VRNet: the size table and the ablation switches.
 
 Plain dataclasses and enums, no torch: the CLI validates names and switches before torch loads.
-The widths and stage numbers are those of the authors' released model (asy-vrnet-reference-code.md),
+The widths and stage numbers are those of the authors' released model (docs/reference.md, "Structure"),
 whose nano size (width 0.25, 320x320) is the paper's 4.12 M parameters / 3.26 GFLOPs.
 """
 
@@ -26,6 +26,17 @@ class NeckUnit(StrEnum):
     COC = "coc"  # the paper's VRCoC-FPN: a Contextual Clustering block per level
     CONV = "conv"  # ablation "CoC-FPN -> Conv-FPN": two 3x3 convolutions with a residual
 
+
+class MlpActivation(StrEnum):
+    """The activation inside every CoC block's MLP."""
+
+    GELU = "gelu"  # the paper's (exact, erf)
+    GELU_TANH = "gelu-tanh"  # GELU's tanh approximation
+    QUICK_GELU = "quick-gelu"  # x * sigmoid(1.702 x): onnxruntime fuses it into one QuickGelu node
+
+
+# Strides the radar attention may run at: divisors of the input multiple (32), 1 = the input resolution.
+RADAR_ATTENTION_STRIDES = (1, 2, 4, 8)
 
 # How an ONNX export writes a deformable convolution (deform.py); the first is the default.
 ONNX_DEFORM_OPS = ("DeformConv", "GridSample")
@@ -99,12 +110,16 @@ class ModelConfig:
     neck_unit: NeckUnit = NeckUnit.COC
     detection_head: DetectionHeadKind = DetectionHeadKind.DECOUPLED
     camera_only: bool = False
+    # Speed options (docs/results.md); the defaults are the paper-faithful model (PAPER_FAITHFUL).
+    radar_attention_stride: int = 1  # the deformable radar attention runs on the map pooled by this, 1 = input resolution
+    mlp_activation: MlpActivation = MlpActivation.GELU
 
     def __post_init__(self) -> None:
         for field_name, enum in (
             ("fusion", FusionKind),
             ("neck_unit", NeckUnit),
             ("detection_head", DetectionHeadKind),
+            ("mlp_activation", MlpActivation),
         ):
             value = getattr(self, field_name)
             try:
@@ -112,6 +127,11 @@ class ModelConfig:
             except ValueError:
                 choices = ", ".join(member.value for member in enum)
                 raise ValueError(f"ModelConfig.{field_name}={value!r}: choose one of {choices}") from None
+        if self.radar_attention_stride not in RADAR_ATTENTION_STRIDES:
+            raise ValueError(
+                f"ModelConfig.radar_attention_stride={self.radar_attention_stride}: choose one of "
+                f"{', '.join(map(str, RADAR_ATTENTION_STRIDES))} (1 = the paper's input resolution)"
+            )
         if not self.width > 0:
             raise ValueError(f"ModelConfig.width={self.width}: must be > 0 (nano is 0.25)")
         for field_name in (
@@ -141,6 +161,15 @@ class ModelConfig:
     @property
     def uses_radar(self) -> bool:
         return not self.camera_only
+
+    @property
+    def paper_faithful(self) -> bool:
+        """The speed options at the paper's choices (ablation switches aside)."""
+        return all(getattr(self, name) == value for name, value in PAPER_FAITHFUL.items())
+
+
+# The speed options as the paper has them: radar attention at input resolution, exact GELU.
+PAPER_FAITHFUL: dict[str, Any] = {"radar_attention_stride": 1, "mlp_activation": MlpActivation.GELU}
 
 
 def model_config(name: str, num_classes: int = 7, num_seg_classes: int = 9, **switches: Any) -> ModelConfig:

@@ -127,12 +127,23 @@ class DeformableSpatialAttention(nn.Module):
 
     A deformable kernel follows the irregular, sparse shape of radar returns (paper, feature
     preparation) so clutter away from objects can be gated down.
+
+    ``stride`` 1 is the paper's: the attention at input resolution. A stride s > 1 (a speed option,
+    same parameters) summarises s x s cells (mean of the channel means, max of the channel maxima,
+    so a sparse return survives), runs the deformable conv on that s^2-times smaller map and
+    upsamples the attention bilinearly to the input.
     """
 
-    def __init__(self, kernel_size: int = 3) -> None:
+    def __init__(self, kernel_size: int = 3, stride: int = 1) -> None:
         super().__init__()
+        self.stride = stride
         self.conv = ModulatedDeformConv2d(2, 1, kernel_size)
 
     def forward(self, x: Tensor) -> Tensor:
-        summary = torch.cat([x.mean(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)], dim=1)
-        return x * torch.sigmoid(self.conv(summary))
+        s = self.stride
+        means, maxima = (x, x) if s == 1 else (F.avg_pool2d(x, s), F.max_pool2d(x, s))
+        summary = torch.cat([means.mean(dim=1, keepdim=True), maxima.amax(dim=1, keepdim=True)], dim=1)
+        attention = torch.sigmoid(self.conv(summary))
+        if s > 1:
+            attention = F.interpolate(attention, scale_factor=float(s), mode="bilinear", align_corners=False)
+        return x * attention

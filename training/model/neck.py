@@ -65,6 +65,7 @@ def make_unit(config: ModelConfig, stage: int, dim: int) -> nn.Module:
         config.proposals,
         config.neck_mlp_ratio,
         config.layer_scale,
+        config.mlp_activation,
     )
 
 
