@@ -48,3 +48,15 @@ def test_ceiling_json_times_both_bundled_models_and_a_reference_of_their_flops()
         assert row["ratio"] == round(row["ms"]["median"] / reference["ms"]["median"], 3)
         assert row["gflops_per_s"] == round(row["flops"] / row["ms"]["median"] / 1e6, 2)
     assert 0 < reference["ms"]["median"] <= reference["ms"]["p90"] and reference["gflops_per_s"] > 0
+
+
+def test_profile_shares_by_op_type_of_the_bundled_model() -> None:
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "profile_model.py"), "--runs", "1",
+                             "--warmup", "0", "--threads", "1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(result.stdout)["results"]
+    ops = {op["op"]: op for op in row["ops"]}
+    assert ops["DeformConv"]["nodes"] == 1 and ops["Conv"]["nodes"] > 10  # the radar attention, the reducers
+    assert sum(op["nodes"] for op in row["ops"]) == row["executed_nodes"] < row["graph_nodes"]
+    assert abs(sum(op["share"] for op in row["ops"]) - 1) < 0.01
+    assert [op["ms"] for op in row["ops"]] == sorted((op["ms"] for op in row["ops"]), reverse=True)
