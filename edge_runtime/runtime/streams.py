@@ -116,6 +116,11 @@ def reader(stream: Stream, instance: str, retry_s: float = 0.0) -> RingReader:
     return RingReader(ring_name(instance, stream.name), retry_s)
 
 
+def attach(stream: Stream, instance: str, timeout_s: float) -> LatestRing:
+    """A data stream's ring, waiting up to ``timeout_s`` for its writer to create it (tools, tests)."""
+    return LatestRing.attach(ring_name(instance, stream.name), timeout_s)
+
+
 def reads(process: str) -> tuple[Stream, ...]:
     """The data streams a process reads (needed or when present)."""
     return tuple(s for s in DATA_STREAMS if process in s.readers + s.optional_readers)
