@@ -76,6 +76,8 @@ Detection record (44 bytes, offsets within the record):
 | +42 | u_SortIndex | u16 | |
 
 Points come out in the WaterScenes radar frame (X right, Y down, Z forward) relative to the sensor.
+The range-rate and azimuth signs are assumptions no public source states; docs/drivers.md says how
+an installer checks them on the water (a target moving away, a target on the right).
 The timestamp column is the receive wall time (the sensor clock is only meaningful when it is
 synchronised); the sensor time travels on ``Ars548DetectionList``.
 """
