@@ -12,6 +12,8 @@ keeps ``radar_hz`` however slowly the camera renders. The camera renders in a th
 on a machine too busy for ``camera_hz`` it renders the frame due when the rendering is expected
 to end and skips the ticks before it (``camera_ticks_skipped``), as a camera delivers fewer
 frames rather than older ones; a rendered frame the reader never took is ``dropped_camera``.
+A radar frame read after a stall of this process is the newest one due, with the ticks before it
+skipped (``radar_ticks_skipped``), not a burst of stale frames.
 A frame is stamped at its due time, or when it was ready if that is more than
 ``LATE_TOLERANCE_NS`` later (``late_camera_frames``, ``late_radar_frames``), so no frame is ever
 stamped before it existed and a sensor's capture-to-publication latency never includes the
@@ -69,14 +71,14 @@ class _Ticks:
 
 
 class SimSource:
-    """Source (contract 2) over the world's ``LiveScene`` frames."""
+    """``Source`` (drivers/base.py) over the world's ``LiveScene`` frames."""
 
     def __init__(self, section: CameraConfig) -> None:
         self.options = section.sim
         self.world = world_for(section)
         self.calibration: Calibration = self.world.calib
         self.counters: dict[str, int] = {"scenes": 0, "camera_ticks_skipped": 0, "late_camera_frames": 0,
-                                         "late_radar_frames": 0, "dropped_camera": 0}
+                                         "radar_ticks_skipped": 0, "late_radar_frames": 0, "dropped_camera": 0}
         self.name = f"scene {self.options.scene}"
         self._scenes: dict[int, LiveScene] = {}
         self._scenes_lock = threading.Lock()
@@ -160,6 +162,12 @@ class SimSource:
         if self._thread is None:
             raise RuntimeError("SimSource.read before open")  # a programming error, not a lost device
         if self._radar is None:
+            # after a stall (a busy machine starving this process) the newest due frame, not a burst
+            now_s = (time.monotonic_ns() - self._anchor_ns) / 1e9
+            newest_due = self._radar_ticks.at_or_after(now_s + 1e-9) - 1
+            if newest_due > self._radar_tick:
+                self.counters["radar_ticks_skipped"] += newest_due - self._radar_tick
+                self._radar_tick = newest_due
             scene, frame = self._radar_ticks.frame(self._radar_tick)
             self._radar = (self._due_ns(self._radar_ticks, self._radar_tick), self._scene(scene).radar(frame))
         due_ns = self._radar[0]
