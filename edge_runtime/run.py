@@ -82,9 +82,11 @@ def configured(config_path: Path | None, model: Path | None) -> RuntimeConfig:
 
 def run(args: argparse.Namespace) -> int:
     from edge_runtime.runtime.preflight import StartupError, preflight
+    from edge_runtime.runtime.logs import install_flood_filter
     from edge_runtime.runtime.supervisor import LOG_FORMAT, Supervisor, default_instance
 
     logging.basicConfig(level=args.log_level, format=LOG_FORMAT, stream=sys.stderr)
+    install_flood_filter()
     try:
         config = configured(args.config, args.model)
         metadata = preflight(config, model_from_option=args.model is not None)

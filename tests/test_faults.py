@@ -207,3 +207,21 @@ def test_rings_of_a_supervisor_killed_by_sigkill_are_removed_by_the_next_start()
             runtime.kill()
         live.close()
         unlink_instance(owned_instance("live", os.getpid()))
+
+
+def test_a_bad_file_in_every_frame_is_counted_but_logged_once_per_window(
+        dataset: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "ws"
+    shutil.copytree(dataset, root)
+    for csv in (root / "radar").iterdir():
+        csv.write_bytes(b"\xff\xfe not utf-8")
+    supervisor = Supervisor(replay_config(root, speed=SPEED, loop=True), new_instance(), [SENSORS])
+    supervisor.start()
+    try:
+        records = watch_sensors(supervisor, lambda r: r and r[-1]["counters"].get("bad_radar", 0) >= 20, 60,
+                                "twenty bad radar files")
+        assert records[-1]["counters"]["camera_frames"] >= 15  # the images still play
+        lines = [line for line in capfd.readouterr().err.splitlines() if "replay: skipped" in line]
+        assert 1 <= len(lines) <= 2, lines  # one per 10 s window, the rest counted into the next
+    finally:
+        supervisor.stop()

@@ -48,11 +48,13 @@ from edge_runtime.precision import choose_precision
 from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime import streams
 from edge_runtime.runtime.lifecycle import stop_requested
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes
 from edge_runtime.runtime.shm import DropCounter, LatestRing
 from edge_runtime.runtime.supervisor import SUPERVISOR
 
 log = logging.getLogger(__name__)
+per_record_log = RateLimitedLog(log)
 
 POLL_S = 0.02
 PERCEPTION_STALE_S = 2.0  # no perception record for this long: status says so
@@ -223,7 +225,7 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
                 latest, latest_ns = decode_detections(detections_part), time.monotonic_ns()
             except MessageError as error:
                 health.count("bad_perception_records")
-                log.warning("publisher: skipped perception record %d: %s", record.stamp.seq, error)
+                per_record_log.warning("publisher: skipped perception record %d: %s", record.stamp.seq, error)
             else:
                 outputs.put("detections", georeference_detections(detections_part, poses.latest(),
                                                                   time.monotonic_ns()))
@@ -276,5 +278,5 @@ def _preview(camera: LatestRing | None, latest: DetectionsMsg, width: int, healt
         return render_preview(decode_camera(record.payload).image, latest, width)
     except (RecordError, RuntimeError) as error:
         health.count("failed_previews")
-        log.warning("publisher: no preview of camera frame %d: %s", record.stamp.seq, error)
+        per_record_log.warning("publisher: no preview of camera frame %d: %s", record.stamp.seq, error)
         return None

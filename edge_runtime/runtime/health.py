@@ -27,6 +27,7 @@ import numpy as np
 from edge_runtime.config import SupervisorConfig
 from edge_runtime.runtime.shm import LatestRing, RingReader
 from edge_runtime.runtime.streams import HEALTH, HEALTH_SLOT_BYTES, health_ring
+from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.runtime.stamps import Stamp
 
 STATES = ("starting", "ok", "degraded", "failed")
@@ -106,6 +107,7 @@ class HealthReporter:
         self._cpu = CpuMeter(os.getpid())
         self._seq = 0
         self._last_publish_ns = 0
+        self._reason_log = RateLimitedLog(log)  # a reason that changes while the state stays: one line per window
         self._ring = LatestRing(health_ring(instance, name), HEALTH_SLOT_BYTES, HEALTH.slots, create=True)
         self._seq = self._ring.last_seq + 1
         self.publish()
@@ -115,10 +117,14 @@ class HealthReporter:
         if state not in STATES:
             raise ValueError(f"health state must be one of {STATES}, got {state!r}")
         changed = (state, reason) != (self.state, self.reason)
+        new_state = state != self.state
         self.state, self.reason = state, reason
         if changed:
             if state in ("degraded", "failed"):
-                log.warning("%s: %s: %s", self.name, state, reason or "(no reason given)")
+                if new_state:
+                    log.warning("%s: %s: %s", self.name, state, reason or "(no reason given)")
+                else:
+                    self._reason_log.warning("%s: still %s: %s", self.name, state, reason, key=state)
             self.publish()
 
     def count(self, counter: str, n: int = 1) -> None:

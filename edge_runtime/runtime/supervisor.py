@@ -24,6 +24,7 @@ from edge_runtime.config import RuntimeConfig
 from edge_runtime.runtime import lifecycle
 from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter, read_health, silence_limit_s
+from edge_runtime.runtime.logs import install_flood_filter
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes, resolve_entry
 from edge_runtime.runtime.shm import owned_instance, unlink_dead_instances, unlink_instance
 from edge_runtime.systemd import SystemdNotifier
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 def child_main(entry: str, config: RuntimeConfig, instance: str, name: str, log_level: int) -> None:
     """What a spawned process runs: logging and stop handlers first, then the entry function."""
     logging.basicConfig(level=log_level, format=LOG_FORMAT)
+    install_flood_filter()  # a warning repeated per frame shows as a few lines with a count, not a scroll
     lifecycle.install_stop_handlers()
     try:
         resolve_entry(entry)(config, instance, name)
