@@ -2,9 +2,10 @@
 
     .venv/bin/python benchmarks/bench_model.py [--name asy-vrnet-nano] [--size 320x320] [--runs 50]
 
-The paper-size nano model at 320x320, batch 1, 2 threads is the figure of issue 3 (the released
-code takes 283 ms on a 2-core CPU like ours). Timings on a shared machine are noisy: compare
-medians from the same machine and moment only.
+The paper-size nano model at 320x320, batch 1, 2 threads is the figure to compare (the authors'
+released code takes 283 ms on a 2-core CPU like ours: docs/reference.md, "Numbers to compare
+against"). Timings on a shared machine are noisy: compare medians from the same machine and moment
+only.
 """
 
 from __future__ import annotations

@@ -336,7 +336,8 @@ def test_overlay_tints_water_and_draws_confident_boxes() -> None:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A checkpoint as contract #2 describes it, holding a random-weights nano model at 64x64."""
+    """A checkpoint with the keys training/engine/checkpoint.py requires, holding a random-weights
+    nano model at 64x64."""
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("run") / "best.pt"
     config = ExperimentConfig().replace("data", input_size=INPUT_SIZE, revp=RevpConfig().to_dict())

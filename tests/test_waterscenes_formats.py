@@ -1,4 +1,4 @@
-"""Per-file parsers and serialisers of WaterScenes (waterscenes-format.md), on hand-written files."""
+"""Per-file parsers and serialisers of WaterScenes (docs/reference.md), on hand-written files."""
 
 from __future__ import annotations
 

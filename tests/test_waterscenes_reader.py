@@ -1,5 +1,5 @@
 """WaterScenes reader: on data the writer produced (every field round trips) and on hand-written
-roots of each variant the real releases show (waterscenes-format.md)."""
+roots of each variant the real releases show (docs/reference.md, "WaterScenes on disk")."""
 
 from __future__ import annotations
 

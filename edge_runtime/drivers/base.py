@@ -1,7 +1,8 @@
 """What every sensor source shares: the reading it returns, the error it raises, and the conversion
 of radar returns into WaterScenes columns.
 
-A source is opened, read and closed by the generic driver process (contract 2). It raises
+A source (``Source`` below) is opened, read and closed by the generic driver process
+(drivers/process.py). It raises
 ``SourceError`` only when the device or stream is lost (the process reopens it with back-off); a bad
 packet or frame is counted in ``source.counters`` and skipped, because one corrupt datagram must
 never take the radar down.

@@ -92,7 +92,7 @@ def classify_source(source: str | int, backend: str = "auto") -> CaptureTarget:
 
 
 class OpenCvCamera:
-    """A camera source (contract 2). ``width``/``height`` (0 = the device's default) and ``fps``
+    """A camera ``Source`` (drivers/base.py). ``width``/``height`` (0 = the device's default) and ``fps``
     (0 = the device's own) are requested from a V4L2 device; other sources deliver their own size
     (the driver process resizes to the configured one and scales the calibration with it). ``fps``
     also paces a video file (0 = the file's own rate)."""

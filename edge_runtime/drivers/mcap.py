@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 class McapSource:
-    """Source (contract 2) over a recording."""
+    """``Source`` (drivers/base.py) over a recording."""
 
     def __init__(self, section: CameraConfig) -> None:
         self.options = section.mcap

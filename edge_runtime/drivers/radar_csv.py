@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 
 class RadarCsvReplay:
-    """A radar source (contract 2). ``path`` is a WaterScenes root (its ``radar/`` is used) or the
+    """A radar ``Source`` (drivers/base.py). ``path`` is a WaterScenes root (its ``radar/`` is used) or the
     folder of CSVs itself."""
 
     def __init__(

@@ -54,7 +54,7 @@ def _as_float(text: str) -> float | None:
 
 
 class ReplaySource:
-    """Source (contract 2) over a WaterScenes folder."""
+    """``Source`` (drivers/base.py) over a WaterScenes folder."""
 
     def __init__(self, section: CameraConfig) -> None:
         self.options = section.replay

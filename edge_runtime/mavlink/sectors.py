@@ -30,7 +30,7 @@ from edge_runtime.interfaces.messages import Detection
 
 MAX_SECTORS = 72  # OBSTACLE_DISTANCE carries exactly 72 distances
 UINT16_MAX = 65535  # "not observed"
-CELL_UNKNOWN, CELL_FREE, CELL_OCCUPIED = 0, 1, 2  # GridMsg cell states (contract 4)
+CELL_UNKNOWN, CELL_FREE, CELL_OCCUPIED = 0, 1, 2  # GridMsg cell states, in messages.CELL_NAMES order
 
 
 class GridLike(Protocol):

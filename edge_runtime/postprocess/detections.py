@@ -9,7 +9,8 @@ import numpy as np
 
 from edge_runtime.postprocess.nms import PostprocessError, check_boxes, check_finite, nms
 
-# The reference's numbers (asy-vrnet-reference-code.md, "Decoding").
+# The authors' released decoding: score = obj x cls, class-aware NMS, confidence 0.05 to evaluate and
+# 0.3 to predict, at most 100 boxes (docs/reference.md, "Decoding").
 EVAL_CONF_THRESHOLD = 0.05
 PREDICT_CONF_THRESHOLD = 0.3
 NMS_IOU_THRESHOLD = 0.5

@@ -1,5 +1,6 @@
 """Radar points to image pixels: the one projection used by the synthetic world, training and the
-runtime (waterscenes-format.md, "Calibration")."""
+runtime: ``[u v w] = P T [x y z 1]``, pixel ``(u/w, v/w)``, with ``T`` the 4x4 radar-to-camera
+transform and ``P`` the 3x4 camera projection of the calib file (docs/reference.md, "Calibration")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Parsers and serialisers for each file kind of a WaterScenes dataset (waterscenes-format.md).
+"""Parsers and serialisers for each file kind of a WaterScenes dataset (its layout:
+docs/reference.md, "WaterScenes on disk").
 
 One function per file kind, numpy + OpenCV + stdlib only, because the runtime's replay driver
 reads recordings with these too. Every parser raises ``FormatError`` naming the file and the line,

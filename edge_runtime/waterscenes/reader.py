@@ -1,4 +1,4 @@
-"""Read a WaterScenes dataset root (waterscenes-format.md) into ``Sample`` records.
+"""Read a WaterScenes dataset root (docs/reference.md, "WaterScenes on disk") into ``Sample`` records.
 
 The folders are listed once when the dataset is opened, so opening 54,120 frames costs a few
 directory scans and no per-frame file probing. Every file-level fault raises ``FormatError``

@@ -1,7 +1,7 @@
 """The in-memory records of one WaterScenes frame, shared by the reader, the writer, the synthetic
 world, training and the runtime's replay driver.
 
-Conventions (waterscenes-format.md):
+Conventions (docs/reference.md, "WaterScenes on disk"):
 - Camera and radar frames: X lateral (right), Y down, Z forward, metres.
 - Images are H x W x 3 uint8 in OpenCV's BGR order.
 - Boxes are pixel x1, y1, x2, y2 in the frame's own image.
@@ -16,8 +16,9 @@ import numpy as np
 
 DETECTION_CLASSES: tuple[str, ...] = ("pier", "buoy", "sailor", "ship", "boat", "vessel", "kayak")
 
-# Semantic order of the public release (waterscenes-format.md); `semantic/label_mapping.txt`
-# overrides it when present. Water is the drivable area.
+# Semantic order of the public release, backed by pixel histograms of the masks (water the most
+# frequent, kayak the rarest; not the detection order); `semantic/label_mapping.txt` overrides it
+# when present. Water is the drivable area.
 SEMANTIC_CLASSES: tuple[str, ...] = (
     "background", "ship", "buoy", "sailor", "pier", "boat", "vessel", "kayak", "water",
 )

@@ -1,5 +1,5 @@
 """Write ``Sample`` records as a WaterScenes dataset root, in exactly the layout ``WaterScenes``
-reads (waterscenes-format.md): how the synthetic world becomes a dataset, and how the loader is
+reads (docs/reference.md, "WaterScenes on disk"): how the synthetic world becomes a dataset, and how the loader is
 tested without the real data."""
 
 from __future__ import annotations

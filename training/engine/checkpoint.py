@@ -1,4 +1,4 @@
-"""Checkpoints: one dict written with torch.save (contract #2 of the training side).
+"""Checkpoints: one dict written with torch.save, the one format training, evaluation and export read.
 
 Keys: ``model`` (state dict), ``ema`` (averaged state dict or None), ``ema_updates``, ``optimizer``,
 ``scheduler``, ``scaler``, ``weighting`` (the loss weighting's state dict), ``rng``, ``epoch``

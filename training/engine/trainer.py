@@ -1,4 +1,4 @@
-"""The training loop of ASY-VRNet (asy-vrnet-reference-code.md, "Training"; issue 4, item 3).
+"""The training loop of ASY-VRNet (the recipe: docs/reference.md, "Training").
 
 One optimiser step: normalise the uint8 images (``normalize_images``, the one normalisation),
 forward under autocast, the four sub-task losses {box, obj, cls, seg} in float32, the multi-task
@@ -266,7 +266,7 @@ class Trainer:
         self.metrics = dict(checkpoint["metrics"])
 
     def state(self) -> dict[str, Any]:
-        """The checkpoint dict of the current moment (contract #2)."""
+        """The checkpoint dict of the current moment (its keys: engine/checkpoint.py)."""
         return {
             "model": unwrap_model(self.model).state_dict(),
             "ema": self.ema.state_dict() if self.ema is not None else None,

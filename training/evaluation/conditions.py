@@ -1,4 +1,5 @@
-"""The paper's adverse-condition subsets (waterscenes-format.md, "Conditions"): which frames are
+"""The paper's adverse-condition subsets (dark = night or nightfall, dim = dim lighting, small =
+COCO-small objects; docs/reference.md, "Conditions"): which frames are
 dark or dim, read from each frame's ``conditions`` (information_list.csv), and which hold small
 objects. A frame without the column is in no subset: an unknown condition is not an adverse one.
 """

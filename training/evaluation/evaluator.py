@@ -228,7 +228,7 @@ def evaluate(
     progress: bool = True,
     overlay_frames: int = DEFAULT_OVERLAY_FRAMES,
 ) -> EvalReport:
-    """Score ``model`` on every batch of ``loader`` (collated ``Batch``es, contract #1).
+    """Score ``model`` on every batch of ``loader`` (``Batch``es collated by training/data/loader.py).
 
     The model must already be on ``device``; it is put in eval mode for the run and given back
     in the mode it came in. Frames are evaluated at the loader's input size. ``overlay_frames``

@@ -1,6 +1,6 @@
 """Weighting of the four sub-task losses {box, obj, cls, seg} into the one loss to backpropagate
-(asy-vrnet-paper.tex, "Multi-task Optimization Strategy", and its Table "Results of Multi-Task
-Training Methods"), behind one interface:
+(the paper's uncertainty weighting, equation 10, and the alternatives of its comparison of
+multi-task training methods: docs/reference.md, "The paper"), behind one interface:
 
     total = weighting(losses, shared_parameters)  # then total.backward(); optimiser.step()
 
@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 TASKS: tuple[str, ...] = ("box", "obj", "cls", "seg")
 
-# The released code's fixed weights (asy-vrnet-reference-code.md): detection box : obj : cls =
+# The released code's fixed weights (docs/reference.md, "Structure"): detection box : obj : cls =
 # 1 : 2 : 2, segmentation x 5.
 REFERENCE_MANUAL_WEIGHTS: dict[str, float] = {"box": 1.0, "obj": 2.0, "cls": 2.0, "seg": 5.0}
 

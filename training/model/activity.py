@@ -3,7 +3,7 @@
 A CoC block is residual, x + ls * CoC(GN(x)) then x + ls * MLP(GN(x)), with its layer scales ls
 starting at ``ModelConfig.layer_scale``. Its *residual share* ||block(x) - x|| / ||x|| says whether
 training has switched it on: a block whose share stays near its starting scale is an identity
-that costs compute and adds little. The released code starts at 1e-5 (asy-vrnet-reference-code.md)
+that costs compute and adds little. The released code starts at 1e-5 (docs/reference.md)
 for 100 epochs of 54,120 frames; after a short schedule the shares tell whether the blocks woke up.
 """
 
