@@ -224,13 +224,15 @@ def location_fixes(msg: DetectionsMsg) -> tuple[LocationFix | None, list[Locatio
 class FoxgloveView:
     """The channels of one context, and the conversions that fill them."""
 
-    def __init__(self, context: foxglove.Context, mounting: Mounting | None) -> None:
+    def __init__(self, context: foxglove.Context, mounting: Mounting | None, radar: bool = False) -> None:
+        """``radar``: a ``/radar/points`` channel (the recorder's, which reads the radar ring; zenoh
+        carries no radar points, so the live view has none)."""
         self.mounting = mounting
         self.image = CompressedImageChannel(TOPICS["image"], context=context)
         self.annotations = ImageAnnotationsChannel(TOPICS["annotations"], context=context)
         self.obstacles = SceneUpdateChannel(TOPICS["obstacles"], context=context)
         self.grid = GridChannel(TOPICS["grid"], context=context)
-        self.radar = PointCloudChannel(TOPICS["radar"], context=context)
+        self.radar = PointCloudChannel(TOPICS["radar"], context=context) if radar else None
         self.tf = FrameTransformsChannel(TOPICS["tf"], context=context)
         self.vessel_fix = LocationFixChannel(TOPICS["vessel_fix"], context=context)
         self.obstacle_fix = LocationFixChannel(TOPICS["obstacle_fix"], context=context)

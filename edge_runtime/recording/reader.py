@@ -63,7 +63,8 @@ class Recording:
         return cls(files)
 
     def messages(self, topics: set[str] | None = None, decode: bool = True) -> Iterator[RecordedMessage]:
-        """Every message of every file in file order, then log-time order within a file."""
+        """Every message of every file, in the order written (the recorder writes each as it arrives,
+        at its capture time: streams of different latency interleave a little out of time order)."""
         factory = DecoderFactory()
         decoders: dict[int, Callable[[bytes], Any]] = {}
         for path in self.files:
@@ -71,7 +72,10 @@ class Recording:
             with open(path, "rb") as stream:
                 reader = NonSeekingReader(stream, validate_crcs=True)
                 try:
-                    for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None):
+                    # in file order: sorting by log time would read a whole file before the first message
+                    # (and lose all of one whose end is torn)
+                    for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None,
+                                                                         log_time_order=False):
                         decoded = None
                         if decode:
                             if channel.id not in decoders:

@@ -53,7 +53,7 @@ class Recorder:
         self.feed = feed
         self.section = section
         self.context = foxglove.Context()
-        self.view = FoxgloveView(self.context, mounting)
+        self.view = FoxgloveView(self.context, mounting, radar=section.radar)
         self.detections = foxglove.Channel(RAW_TOPICS["detections"], message_encoding="json", context=self.context)
         self.grid = foxglove.Channel(RAW_TOPICS["drivable_grid"], message_encoding="usv-edge/grid/1",
                                      schema=GRID_SCHEMA, context=self.context)
