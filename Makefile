@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt
 
-.PHONY: run test venv install-runtime install-all clean
+.PHONY: run test wheel venv install-runtime install-all clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,11 @@ run: install-runtime
 
 test: install-all $(VENV)/.system-deps $(VENV)/.browser-deps
 	$(PY) -m pytest -q
+
+# The installable package (runtime and training, no dependencies inside) for `pip install dist/...whl`
+# or deploy/install.sh; pip fetches the build backend (setuptools) from the package index.
+wheel: $(VENV)/bin/python
+	$(PY) -m pip wheel --quiet --disable-pip-version-check --no-deps -w dist .
 
 clean:
 	rm -rf $(VENV) .pytest_cache
