@@ -13,7 +13,9 @@ import pytest
 
 from edge_runtime.config import ConfigError, config_from_toml
 from edge_runtime.mavlink.bridge import settings_from_config
-from edge_runtime.mavlink.feed import RECOVER_S, FeedState, Hysteresis, feed_state, statustext_chunks
+from edge_runtime.mavlink.feed import (
+    MAX_RECOVER_S, RECOVER_S, RELAPSE_FORGOTTEN_S, FeedState, Hysteresis, feed_state, statustext_chunks,
+)
 from edge_runtime.interfaces.pose import PoseRecord, body_to_latlon, georeference_detections
 from edge_runtime.mavlink.link import mavlink, parse_link_url
 from edge_runtime.mavlink.signing import SignatureCheck, SigningKeyError, read_signing_key
@@ -211,10 +213,31 @@ def test_hysteresis_reports_a_flapping_feed_as_one_steady_stale() -> None:
     # latency near the bound: fresh for 100 ms, stale for 50 ms, for a minute
     changes = alternating(Hysteresis(), 60.0, 0.05, lambda i: stale if i % 3 == 2 else ok)
     assert [state for _, state in changes] == [ok, stale], "one ok, then one stale for the whole minute"
-    # stale one frame interval in every 2.5 s: the worst a 2 s hold allows is a change pair per relapse
-    changes = alternating(Hysteresis(), 60.0, 0.05, lambda i: stale if i % 50 == 49 else ok)
-    assert len(changes) <= 1 + 2 * 60 / (RECOVER_S + 0.05) and all(
-        later - earlier >= RECOVER_S for (earlier, a), (later, b) in zip(changes, changes[1:]) if b == ok)
+    # stale for one frame interval every P seconds, for ten minutes: the hold doubles with each relapse,
+    # so a relapse faster than the hold keeps it stale, and at most one pair of changes per 30 s remains
+    for period_s in (2.5, 10.0, 31.0, 45.0):
+        every = round(period_s / 0.05)
+        changes = alternating(Hysteresis(), 600.0, 0.05, lambda i: stale if i % every == every - 1 else ok)
+        late = [t for t, _ in changes if t >= 180.0]
+        assert len(late) <= 420 / period_s * 2 + 1 and len(late) <= 420 / MAX_RECOVER_S * 2 + 1, (period_s, late)
+        if period_s < MAX_RECOVER_S:
+            assert not late and changes[-1][1] == stale, "relapsing faster than the hold: one steady stale"
+
+
+def test_hysteresis_forgets_relapses_after_a_long_good_run() -> None:
+    ok, stale = FeedState("ok"), FeedState("stale", "x")
+    hysteresis = Hysteresis()
+    hysteresis.update(ok, 0.0)
+    now = 0.0
+    for relapse in range(3):  # stale for an instant, then ok until reported ok again
+        now += 1.0
+        assert hysteresis.update(stale, now) and hysteresis.hold_s == RECOVER_S * 2 ** relapse
+        while not hysteresis.update(ok, now):
+            now += 0.05
+    assert hysteresis.update(stale, now + 1.0) and hysteresis.hold_s == 8 * RECOVER_S
+    assert not hysteresis.update(ok, now + 1.05) and hysteresis.update(ok, now + 1.05 + 8 * RECOVER_S)
+    assert hysteresis.update(stale, now + 2.0 + 8 * RECOVER_S + RELAPSE_FORGOTTEN_S)
+    assert hysteresis.hold_s == RECOVER_S, "a minute of ok forgets the relapses before it"
 
 
 def test_hysteresis_worse_at_once_better_after_the_hold() -> None:

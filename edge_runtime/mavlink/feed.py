@@ -8,9 +8,9 @@ the UTC clock until then) and optionally one OBSTACLE_DISTANCE_3D per ranged det
 What is *reported* (HEARTBEAT ``system_status``, one STATUSTEXT per change, the log line, the
 bridge's health) changes with hysteresis, so perception whose latency hovers near ``stale_ms`` shows
 as one steady "stale", not a flicker: a worse state (degraded, stale) is reported the moment it
-happens; a better one only after it held for ``RECOVER_S`` without a single relapse. A feed that
-turns stale, even for one frame interval in every two seconds, stays reported stale (CRITICAL)
-while the frames that are fresh still go out. HEARTBEAT goes out at 1 Hz; a state change sends one
+happens; a better one only after it held without a single relapse for 2 s, 4 s after a relapse,
+then 8, 16, up to 30 s (``Hysteresis``). A feed that keeps turning stale stays reported stale
+(CRITICAL) while the frames that are fresh still go out: at most one pair of changes per 30 s. HEARTBEAT goes out at 1 Hz; a state change sends one
 early, never closer than ``MIN_HEARTBEAT_GAP_S`` to the previous one.
 """
 
@@ -27,12 +27,15 @@ from edge_runtime.mavlink.link import mavlink
 from edge_runtime.mavlink.sectors import SectorLayout, SectorMapper, SectorReading, detection_positions, is_fresh
 from edge_runtime.mavlink.timesync import TimeSync
 from edge_runtime.runtime import streams
+from edge_runtime.runtime.backoff import Backoff
 from edge_runtime.runtime.health import HealthReporter
 from edge_runtime.runtime.logs import RateLimitedLog
 
 HEARTBEAT_PERIOD_S = 1.0
 MIN_HEARTBEAT_GAP_S = 0.5  # an early HEARTBEAT at a state change keeps at least this from the last one
-RECOVER_S = 2.0  # a better state is reported once it held this long (at 6.7 frames/s: 13 frames)
+RECOVER_S = 2.0  # a better state is reported once it held this long (at 6.7 frames/s: 13 frames) ...
+MAX_RECOVER_S = 30.0  # ... doubling with each relapse up to this
+RELAPSE_FORGOTTEN_S = 60.0  # a better state that lasted this long forgets the relapses before it
 TIMESYNC_PERIOD_S = (1.0, 10.0)  # before / after the first answer
 RING_RETRY_S = 0.5  # how often to look for the perception ring before perception created it
 STATUSTEXT_CHARS = 50  # the text field of one STATUSTEXT
@@ -96,26 +99,42 @@ def statustext_chunks(text: str, text_id: int) -> list[tuple[int, int, bytes]]:
 
 
 class Hysteresis:
-    """The reported state: worse at once, better only after ``hold_s`` with no relapse."""
+    """The reported state: worse at once; better only after it held, with no relapse, for a hold that
+    starts at ``RECOVER_S`` and doubles with every relapse up to ``MAX_RECOVER_S`` (the runtime's
+    back-off policy); a better state that lasted ``RELAPSE_FORGOTTEN_S`` starts again from
+    ``RECOVER_S``. So a feed that keeps relapsing settles into one steady "stale"."""
 
-    def __init__(self, hold_s: float = RECOVER_S) -> None:
-        self.hold_s = hold_s
+    def __init__(self, hold_s: float = RECOVER_S, max_hold_s: float = MAX_RECOVER_S) -> None:
         self.reported = FeedState("waiting", "no perception frame yet")
+        self.hold_s = hold_s
+        self._holds = Backoff(hold_s, max_hold_s, stable_s=RELAPSE_FORGOTTEN_S)
         self._better_since: float | None = None
+        self._recovered = False  # the reported state is a recovery that has not relapsed yet
 
     def update(self, state: FeedState, now: float) -> bool:
         """Take this instant's state; True when the reported state changed."""
         if state == self.reported:
             self._better_since = None
             return False
-        if self.reported.level != "waiting" and RANK[state.level] <= RANK[self.reported.level]:
+        if self.reported.level == "waiting":  # the first frame: nothing to hold against
+            self._recover(now)
+        elif RANK[state.level] > RANK[self.reported.level]:
+            if self._recovered:  # one relapse, however many steps worse it goes
+                self._recovered = False
+                self.hold_s = self._holds.failed(now)
+        else:
             if self._better_since is None:
                 self._better_since = now
             if now - self._better_since < self.hold_s:
                 return False
+            self._recover(now)
         self.reported = state
         self._better_since = None
         return True
+
+    def _recover(self, now: float) -> None:
+        self._recovered = True
+        self._holds.succeeded(now)
 
 
 class ObstacleFeed:
