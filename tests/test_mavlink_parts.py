@@ -3,8 +3,11 @@ and its hysteresis, STATUSTEXT chunks, georeferencing."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
+import subprocess
 from dataclasses import replace
 from pathlib import Path
 
@@ -271,3 +274,17 @@ def test_autopilot_ids_are_mavlink_ids(field: str, value: int) -> None:
     assert config_from_toml("").mavlink.autopilot_system == 1 and config_from_toml("").mavlink.autopilot_component == 1
     with pytest.raises(ConfigError, match=rf"vessel\.toml: mavlink\.{field}: expected an integer from 1 to 255"):
         config_from_toml(f"[mavlink]\n{field} = {value}\n", "vessel.toml")
+
+
+def test_the_documented_key_command_makes_the_key_mavproxy_derives_from_the_passphrase(tmp_path: Path) -> None:
+    """docs/vessel-install.md's key file line, run: the file holds SHA-256(passphrase), the key
+    MAVProxy's `signing setup PASSPHRASE` gives the autopilot."""
+    docs = (Path(__file__).resolve().parents[1] / "docs/vessel-install.md").read_text()
+    line = next(line for line in docs.splitlines() if "sha256sum" in line)
+    key = tmp_path / "signing.key"
+    key.touch(0o600)
+    command = line.replace("sudo tee /etc/usv-edge/mavlink-signing.key", f"tee {key}")
+    assert command != line
+    subprocess.run(["bash", "-c", command], env={"PASSPHRASE": "correct horse", "PATH": os.environ["PATH"]},
+                   check=True, timeout=30)
+    assert read_signing_key(key) == hashlib.sha256(b"correct horse").digest()
