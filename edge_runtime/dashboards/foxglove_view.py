@@ -69,6 +69,7 @@ RED, AMBER, WHITE = Color(r=1, g=0.1, b=0.1, a=1), Color(r=1, g=0.78, b=0, a=1),
 # rgba per cell state: unknown grey, free water blue, occupied red
 CELL_RGBA = np.array([[128, 128, 128, 90], [0, 150, 255, 110], [255, 40, 40, 220]], np.uint8)
 OBSTACLE_SIZE_M = 2.0
+SUMMARY_S = 10.0  # the health and every reason go to /log this often, besides each change
 # level frame (x right, y down, z forward) -> body (x forward, y right, z down)
 LEVEL_TO_BODY = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # Grid cells: its local x runs along our columns (body y), local y along our rows (body x), so
@@ -241,6 +242,7 @@ class FoxgloveView:
         self.image_width: int | None = None  # of the images on /camera/image, for the annotations' scale
         self.reasons: set[str] = set()
         self.health = ""
+        self.summary_ns = 0
 
     def camera_image(self, jpeg: bytes, wall_ns: int, width: int) -> None:
         self.image_width = width
@@ -267,15 +269,17 @@ class FoxgloveView:
         self.radar.log(point_cloud(points, wall_ns), log_time=wall_ns)
 
     def status_message(self, msg: StatusMsg, payload: bytes) -> None:
-        """Status as JSON; a Log line for each reason that appears or clears and each change of health."""
+        """Status as JSON; a Log line for each reason that appears or clears, and the health with every
+        reason when it changes and every ``SUMMARY_S`` (for a client that connects later)."""
         ns = msg.stamp.wall_ns
         self.status.log(payload, log_time=ns)
         reasons = set(msg.degraded)
         lines = [(LogLevel.Warning, f"degraded: {r}") for r in sorted(reasons - self.reasons)]
         lines += [(LogLevel.Info, f"cleared: {r}") for r in sorted(self.reasons - reasons)]
-        if msg.health != self.health:
+        if msg.health != self.health or ns - self.summary_ns >= SUMMARY_S * 1e9:
+            self.summary_ns = ns
             level = {"ok": LogLevel.Info, "degraded": LogLevel.Warning}.get(msg.health, LogLevel.Error)
-            lines.append((level, f"health {msg.health}"))
+            lines.append((level, f"health {msg.health}" + (": " + "; ".join(msg.degraded) if msg.degraded else "")))
         for level, text in lines:
             self.log.log(Log(timestamp=stamp(ns), level=level, message=text, name=f"usv-edge/{msg.vessel}"),
                          log_time=ns)
