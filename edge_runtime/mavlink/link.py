@@ -129,12 +129,7 @@ class Link:
 
     def failed(self, reason: str, now: float) -> None:
         """Close the link and schedule the reopen."""
-        if self.connection is not None:
-            try:
-                self.connection.close()
-            except Exception:  # a broken link may fail to close as well; it is dropped either way
-                pass
-        self.connection = None
+        self.close()
         delay = self._backoff.failed(now)
         self._reopen_at = now + delay
         self.health.count("link_errors")
@@ -195,6 +190,6 @@ class Link:
         if self.connection is not None:
             try:
                 self.connection.close()
-            except Exception:
+            except Exception:  # a broken link may fail to close as well; it is dropped either way
                 pass
             self.connection = None

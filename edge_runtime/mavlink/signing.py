@@ -1,7 +1,10 @@
-"""MAVLink 2 signing key: read from a file only the service user may read.
+"""MAVLink 2 signing: the key, read from a file only the service user may read, and the check of
+incoming signatures.
 
 A key anyone on the vessel computer can read lets anyone sign commands the autopilot will trust,
-so a file open to group or others is refused outright, with the command that fixes it.
+so a file open to group or others is refused outright, with the command that fixes it (``usv-edge
+run`` then does not start at all). The key is the SHA-256 of a passphrase when it comes from
+MAVProxy's ``signing setup``; the file holds it in hex or raw.
 """
 
 from __future__ import annotations
