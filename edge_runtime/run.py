@@ -109,19 +109,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def status_line(supervisor: Supervisor, elapsed_s: int) -> str:
-    """``12 s | ok | camera 30.0 Hz radar 15.0 Hz | perception 29.7 Hz 41/58 ms | drops 0 | restarts 0``."""
+    """``12 s | ok | camera 30.0 Hz radar 15.0 Hz | perception 9.7 Hz 41/58 ms | skipped 612 lost 0 | restarts 0``:
+    skipped are camera frames perception passed over by design (it takes the newest), lost are
+    frames that should have arrived and did not (``frame_gaps``)."""
+    from edge_runtime.interfaces.messages import frame_gaps
     from edge_runtime.runtime.health import read_health, with_process_table
 
     names = list(supervisor.children)
     health = with_process_table(read_health(supervisor.instance, names, supervisor.config.supervisor),
                                 supervisor.processes())
     rates: dict[str, float] = {}
-    drops = 0
     for record in health.values():
         if record is not None:
             for stream in ("camera", "radar"):
                 rates[stream] = rates.get(stream, 0.0) + record.get("rates_hz", {}).get(stream, 0.0)
-            drops += sum(v for k, v in record.get("counters", {}).items() if k.startswith("dropped"))
     parts = [f"{elapsed_s:4d} s", overall(health, supervisor)]
     parts.append(" ".join(f"{stream} {rate:.1f} Hz" for stream, rate in rates.items()) or "no sensors")
     perception = health.get("perception")
@@ -130,7 +131,8 @@ def status_line(supervisor: Supervisor, elapsed_s: int) -> str:
         latency = f" {total['p50']:.0f}/{total['p99']:.0f} ms p50/p99" if total else ""
         parts.append(f"perception {perception.get('rates_hz', {}).get('frames', 0.0):.1f} Hz{latency}")
     restarts = sum(c.restarts for c in supervisor.children.values())
-    parts += [f"drops {drops}", f"restarts {restarts}"]
+    skipped, lost = frame_gaps({name: record.get("counters", {}) for name, record in health.items() if record})
+    parts += [f"skipped {sum(skipped.values())} lost {sum(lost.values())}", f"restarts {restarts}"]
     return " | ".join(parts)
 
 

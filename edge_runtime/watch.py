@@ -131,6 +131,8 @@ def _detections_lines(msg: DetectionsMsg) -> list[str]:
     total = msg.latency_ms.get("total")
     head = (f"detections seq {msg.seq}: camera frame {msg.camera_seq}, radar frames {msg.radar_seqs or 'none'}, "
             f"latency {total:.0f} ms" if total is not None else f"detections seq {msg.seq}")
+    count = len(msg.detections)
+    head += f": {count} detection{'' if count == 1 else 's'}"  # never a blank: none found is said
     lines = [head + (f"  DEGRADED: {', '.join(msg.degraded)}" if msg.degraded else "")]
     for det in msg.detections[:12]:
         where = (f"{det.range_m:6.1f} m {det.bearing_deg:+6.1f} deg" if det.range_m is not None else "   no range      ")
@@ -154,8 +156,9 @@ def _status_lines(msg: StatusMsg) -> list[str]:
         if comp.rss_mb is not None:
             parts.append(f"{comp.rss_mb:.0f} MB")
         lines.append(f"  {name:<11} {comp.state:<9} {', '.join(parts)}" + (f"  ({comp.reason})" if comp.reason else ""))
-    if msg.drops:
-        lines.append("  drops: " + ", ".join(f"{k} {v}" for k, v in msg.drops.items()))
+    for title, gaps in (("skipped (by design)", msg.skipped), ("lost", msg.lost)):
+        if gaps:
+            lines.append(f"  {title}: " + ", ".join(f"{k} {v}" for k, v in gaps.items()))
     return lines
 
 

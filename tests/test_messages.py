@@ -176,15 +176,15 @@ def test_status_and_info_round_trip() -> None:
         seq=2, stamp=TimeStamp(1, 2), vessel="v1", health="degraded", degraded=["radar_lost"],
         components={
             "perception": ComponentStatus("degraded", "radar lost", 4242, 0.1, {"frames": 14.5},
-                                          {"inference": {"p50": 30.0, "p99": 45.5}}, {"dropped_camera": 3}, 55.0, 180.2),
+                                          {"inference": {"p50": 30.0, "p99": 45.5}}, {"skipped_camera": 3}, 55.0, 180.2),
             "radar": ComponentStatus("failed", "no heartbeat for 3.0 s", None, None),
         },
-        drops={"perception.dropped_camera": 3},
+        skipped={"perception.skipped_camera": 3}, lost={"publisher.dropped_perception": 1},
     )
     assert messages.decode_status(messages.encode_status(status)) == status
     raw = json.loads(messages.encode_status(status))
-    raw["components"]["perception"]["counters"]["dropped_camera"] = 1.5
-    with pytest.raises(MessageError, match=r"status\.components\.perception\.counters\.dropped_camera: expected an integer"):
+    raw["components"]["perception"]["counters"]["skipped_camera"] = 1.5
+    with pytest.raises(MessageError, match=r"status\.components\.perception\.counters\.skipped_camera: expected an integer"):
         messages.decode_status(json.dumps(raw))
     info = InfoMsg("0.1.0", "v1", {"grid": {"cell_m": 0.5}}, {"model_name": "asy-vrnet-nano"})
     assert messages.decode_info(messages.encode_info(info)) == info

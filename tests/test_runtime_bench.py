@@ -23,8 +23,8 @@ def test_summary_against_the_targets() -> None:
     arrivals.other_stages_ms = [4.0 + 2.0 * (i % 2) for i in range(100)]  # each message's own: 5 ms mean
     arrivals.seqs = [s for s in range(103) if s not in (10, 50, 51)]  # three messages never arrived
     stages = {"preprocess": {"p50": 9.0}, "inference": {"p50": 25.0}, "grid": {"p50": 9.0}, "total": {"p50": 44.0}}
-    start = {"perception": health("perception", {"dropped_camera": 5}), "publisher": health("publisher", {})}
-    end = {"perception": health("perception", {"dropped_camera": 12}, stages),
+    start = {"perception": health("perception", {"skipped_camera": 5}), "publisher": health("publisher", {})}
+    end = {"perception": health("perception", {"skipped_camera": 12}, stages),
            "publisher": health("publisher", {"dropped_perception": 1})}
     cpu = {"sensors": 90.0, "perception": 80.0, "publisher": 4.0, "mavlink": 1.0}
     rss0 = {"sensors": 100.0, "perception": 300.0, "publisher": 100.0, "mavlink": 50.0}
@@ -38,7 +38,7 @@ def test_summary_against_the_targets() -> None:
     assert result["latency_ms"]["inference_p50"] == 25.0
     assert result["latency_ms"]["inference_p99"] == 25.0
     assert result["latency_ms"]["outside_inference_p99"] == pytest.approx(49.0 - 25.0)
-    assert result["drops"] == {"camera_frames_perception_missed": 7, "perception_frames_publisher_missed": 1,
+    assert result["drops"] == {"camera_frames_perception_skipped": 7, "perception_frames_publisher_missed": 1,
                                "detections_messages_missed": 3}
     # publisher + bridge measured, perception's non-inference stages 5 ms x 10 frames/s = 5 % (the
     # messages' own stage times, not the health window's 18 ms), the sim left out

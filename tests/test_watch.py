@@ -11,6 +11,7 @@ from pathlib import Path
 
 from helpers import RunningPublisher, free_port, running_publisher, wait_until
 
+from edge_runtime.interfaces.messages import DetectionsMsg, StatusMsg, TimeStamp, encode_detections, encode_status
 from edge_runtime.runtime.health import read_health
 
 from edge_runtime.watch import Watch, key_expression
@@ -98,3 +99,16 @@ def test_view_reports_damaged_payloads_and_resolves_keys() -> None:
     assert row.split()[-1] == "1"  # the BAD column counts it
     assert key_expression("detections", "usv/*/perception") == "usv/*/perception/detections"
     assert key_expression("usv/a/b/**", "ignored") == "usv/a/b/**"
+
+
+def test_view_says_how_many_detections_even_none_and_tells_skipped_from_lost() -> None:
+    view = Watch()
+    empty = DetectionsMsg(4, TimeStamp(1, 2), 17, [8, 9], {"total": 80.0}, [], [])
+    view.receive("usv/v/perception/detections", encode_detections(empty), 10.0)
+    status = StatusMsg(1, TimeStamp(1, 2), "v", "ok", [], {}, skipped={"perception.skipped_camera": 40},
+                       lost={"publisher.dropped_perception": 2})
+    view.receive("usv/v/perception/status", encode_status(status), 10.0)
+    text = view.render(10.5, "header")
+    assert "detections seq 4: camera frame 17, radar frames [8, 9], latency 80 ms: 0 detections" in text
+    assert "  skipped (by design): perception.skipped_camera 40" in text
+    assert "  lost: publisher.dropped_perception 2" in text

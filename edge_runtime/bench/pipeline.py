@@ -205,7 +205,7 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
     rss1 = sum(v for v in rss_end.values() if v)
     growth = 100.0 * (rss1 - rss0) / rss0 if rss0 else None
     drops = {
-        "camera_frames_perception_missed": _counter_delta(health_start, health_end, "perception", "dropped_camera"),
+        "camera_frames_perception_skipped": _counter_delta(health_start, health_end, "perception", "skipped_camera"),
         "perception_frames_publisher_missed": _counter_delta(health_start, health_end, "publisher", "dropped"),
         "detections_messages_missed": missed_messages,
     }

@@ -445,9 +445,23 @@ class StatusMsg:
     health: str  # ok | degraded | failed
     degraded: list[str]  # why health is not "ok" (e.g. "radar_lost", "camera: reconnecting")
     components: dict[str, ComponentStatus]
-    drops: dict[str, int] = field(default_factory=dict)  # "<component>.<counter>" for every dropped_* counter
+    # "<component>.<counter>" -> frames, non-zero only (``frame_gaps``): skipped by design, and lost
+    skipped: dict[str, int] = field(default_factory=dict)
+    lost: dict[str, int] = field(default_factory=dict)
     # The model perception loaded and why: precision, file, requested, cpu, reason ({} until it has one)
     model: dict[str, str] = field(default_factory=dict)
+
+
+def frame_gaps(counters: Mapping[str, Mapping[str, int]]) -> tuple[dict[str, int], dict[str, int]]:
+    """The frames each component skipped by design (counters named ``skipped*``: perception takes
+    the newest camera frame, not every one) and those lost (``dropped*``: a reader missed records
+    it should have seen, a frame no one took), from component -> counters, as
+    ``"<component>.<counter>"`` -> count, non-zero only."""
+    def named(prefix: str) -> dict[str, int]:
+        return {f"{component}.{name}": count for component, values in counters.items()
+                for name, count in values.items() if name.startswith(prefix) and count}
+
+    return named("skipped"), named("dropped")
 
 
 def encode_status(msg: StatusMsg) -> bytes:
@@ -471,7 +485,7 @@ def decode_status(payload: bytes | bytearray | memoryview | str) -> StatusMsg:
     return StatusMsg(
         seq=top.integer("seq"), stamp=top.stamp(), vessel=top.text("vessel"),
         health=top.text("health", HEALTH_STATES), degraded=top.texts("degraded"), components=components,
-        drops=top.number_map("drops", integers=True),
+        skipped=top.number_map("skipped", integers=True), lost=top.number_map("lost", integers=True),
         model={key: top.obj("model").text(key) for key in top.data["model"]} if top.present("model") else {},
     )
 

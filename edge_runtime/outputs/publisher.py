@@ -38,6 +38,7 @@ from edge_runtime.interfaces.messages import (
     decode_detections,
     encode_info,
     encode_status,
+    frame_gaps,
     plain,
     split_perception,
 )
@@ -96,11 +97,10 @@ def build_status(seq: int, vessel: str, records: dict[str, dict | None], specs: 
     else:
         reasons.append(f"perception: no output for {perception_age_s:.1f} s")
     health = "failed" if failed_critical else ("degraded" if reasons else "ok")
-    drops = {f"{n}.{counter}": count for n, c in components.items()
-             for counter, count in c.counters.items() if counter.startswith("dropped") and count}
+    skipped, lost = frame_gaps({n: c.counters for n, c in components.items()})
     model = ((records.get("perception") or {}).get("extra") or {}).get("model", {})
-    return StatusMsg(seq, TimeStamp(time.monotonic_ns(), time.time_ns()), vessel, health, reasons, components, drops,
-                     dict(model))
+    return StatusMsg(seq, TimeStamp(time.monotonic_ns(), time.time_ns()), vessel, health, reasons, components,
+                     skipped=skipped, lost=lost, model=dict(model))
 
 
 # --------------------------------------------------------------------------- preview

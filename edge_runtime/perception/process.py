@@ -12,7 +12,8 @@ Degraded modes, each named in the message's ``degraded`` list and in this proces
 - ``camera_lost``: no camera frame for ``CAMERA_LOST_S``; every new radar frame still gives a
   message whose grid has the radar's returns above the water marked, the rest unknown.
 A frame that cannot be processed (bad record, model error) is counted, logged and skipped.
-Perception takes the newest camera frame, or the next one when that is due soon (freshness.py).
+Perception takes the newest camera frame, or the next one when that is due soon (freshness.py);
+the frames it passes over are counted as ``skipped_camera``: skipped by design, not lost.
 """
 
 from __future__ import annotations
@@ -220,7 +221,7 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
 
 def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instance: str) -> None:
     camera, radar = streams.reader(streams.CAMERA, instance), streams.reader(streams.RADAR, instance)
-    camera_drops = DropCounter()
+    camera_skips = DropCounter()
     cadence = CameraCadence()
     seq = output.last_seq + 1
     last_camera_seq, last_radar_seq = -1, -1
@@ -238,7 +239,7 @@ def _loop(pipeline: Pipeline, output: LatestRing, health: HealthReporter, instan
                 record = cadence.freshest(camera_ring, record)
                 cadence.observe(record.stamp)
                 last_camera_seq, last_camera_ns = record.stamp.seq, time.monotonic_ns()
-                health.count("dropped_camera", camera_drops.observe(record.stamp.seq))
+                health.count("skipped_camera", camera_skips.observe(record.stamp.seq))  # by design: the newest
                 frames = _decoded([record], decode_camera, health, "camera")
                 radar_records = radar_ring.recent(radar_count) if radar_ring is not None else []
                 if frames:
