@@ -59,6 +59,9 @@ def register(bench_commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--keep-endpoints", action="store_true",
                         help="use the configured zenoh endpoints (default: a free loopback port, so the bench "
                              "never meets another runtime)")
+    parser.add_argument("--views", action="store_true",
+                        help="measure with [dashboard] and [recorder] off and on, side by side (bench/views.py)")
+    parser.add_argument("--rounds", type=int, default=1, metavar="N", help="with --views: off/on rounds (default 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=run)
 
@@ -271,6 +274,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         config = configured(args.config, args.model)
+        if args.views:
+            from edge_runtime.bench.views import compare_views, print_views
+
+            result = compare_views(config if args.keep_endpoints else isolated(config), args.duration,
+                                   max(1, args.rounds), not args.json, args.model is not None)
+            if args.json:
+                print(json.dumps(result, indent=2))
+            else:
+                print_views(result)
+            return 0
         result = measure(config if args.keep_endpoints else isolated(config), args.duration, progress=not args.json,
                          model_from_option=args.model is not None)
     except (ConfigError, StartupError) as error:
