@@ -150,3 +150,5 @@ def test_cli_not_a_dataset_exits_2(tmp_path: Path, setup: str) -> None:
     assert "NOT USABLE" in result.stdout
     expected = {"missing": "no such folder", "no-image-folder": "no image/ folder", "unknown-split": "test.txt: no such split file"}
     assert expected[setup] in result.stdout
+    fatal = next(line for line in result.stdout.splitlines() if line.lstrip().startswith("FATAL"))
+    assert fatal.count(str(root)) <= 1, fatal  # the path once, not "ROOT: ROOT: no such folder"

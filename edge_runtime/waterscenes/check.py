@@ -288,7 +288,9 @@ def check_dataset(root: str | Path, split: str | None = None, *, progress: bool 
     try:
         dataset = WaterScenes(root, semantic_classes=report.semantic_classes)
     except (FileNotFoundError, FormatError) as error:
-        report.problems.append(Problem(str(getattr(error, "path", root)), str(getattr(error, "detail", error)), True))
+        where = str(getattr(error, "path", root))
+        reason = str(getattr(error, "detail", error)).removeprefix(f"{where}: ")  # the problem line names it once
+        report.problems.append(Problem(where, reason, True))
         return report
     info_path = root / "information_list.csv"
     if info_path.is_file():
