@@ -39,7 +39,7 @@ TOPICS: tuple[Topic, ...] = (
           "publisher", "the camera image with boxes and ranges drawn, outputs.preview_width pixels wide"),
     Topic("status", PUT, "outputs.status_hz (default 1 Hz)", "application/json;usv-edge/status/1", "StatusMsg",
           messages.decode_status, "publisher",
-          "overall health, degraded reasons, per-component rates, latency, drops, CPU and memory"),
+          "overall health, degraded reasons, per-component rates, latency, frames skipped and lost, CPU and memory"),
     Topic("alive", LIVELINESS, "a token held while the runtime runs", "", "liveliness token", None, "publisher",
           "appears (PUT) when the runtime starts and vanishes (DELETE) when it stops or dies"),
     Topic("info", QUERYABLE, "on request (session.get)", "application/json;usv-edge/info/1", "InfoMsg",
