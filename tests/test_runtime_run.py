@@ -32,13 +32,19 @@ def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-def test_bad_config_stops_start_up_naming_file_and_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("text, message", [
+    ('[perception]\nthreads = "two"\n', 'perception.threads: expected an integer from 1 to 64, got "two"'),
+    ("[mavlink]\nyaw_deg = nan\n", "mavlink.yaw_deg: expected a number from -360 to 360 (finite"),
+    ("[zenoh]\nlisten = ['tcp/127.0.0.1:99999']\n", "zenoh.listen: expected a list of zenoh endpoints"),
+])
+def test_bad_config_stops_start_up_naming_file_and_field(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                         text: str, message: str) -> None:
     config = tmp_path / "boat.toml"
-    config.write_text('[perception]\nthreads = "two"\n')
+    config.write_text(text)
     code, err = run_cli(capsys, "--config", str(config))
     assert code == 2
-    assert f'{config}: perception.threads: expected an integer >= 1, got "two"' in err
-    assert not list(SHM_DIR.glob("usv-usv_*"))  # nothing was started
+    assert err.count("\n") == 1 and f"{config}: {message}" in err  # one line, naming file and field
+    assert not list(SHM_DIR.glob(f"usv-usv_pid{os.getpid()}-*"))  # nothing was started (by this process)
 
 
 def test_missing_bundled_model_says_how_to_get_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -85,7 +91,7 @@ def test_bad_mavlink_section_stops_start_up_naming_the_field(tmp_path: Path, cap
     assert code == 2
     assert f"{config}: {field.replace('KEY', str(tmp_path / named))}" in err
     assert "no such model file" not in err  # stopped before the model check
-    assert not list(SHM_DIR.glob("usv-usv_*"))  # nothing was started
+    assert not list(SHM_DIR.glob(f"usv-usv_pid{os.getpid()}-*"))  # nothing was started (by this process)
 
 
 def test_disabled_mavlink_section_is_not_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from edge_runtime.config import config_from_toml
+
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "usv-edge.service"
 INSTALLED_EXEC = "/opt/usv-edge/venv/bin/usv-edge"
 
@@ -42,7 +44,11 @@ def test_the_unit_says_what_the_runtime_relies_on() -> None:
     unit, service = unit_sections()["Unit"], unit_sections()["Service"]
     assert service["Type"] == ["notify"] and service["Restart"] == ["on-failure"]
     assert re.fullmatch(r"\d+s?", service["WatchdogSec"][0])
-    assert "StartLimitIntervalSec" in unit and "StartLimitBurst" in unit
+    # the supervisor's own recovery of a hung critical process (heartbeat timeout, then the longest
+    # restart delay, then a restart) must fit in WatchdogSec, or systemd kills a runtime that is healing
+    supervisor = config_from_toml("").supervisor
+    assert int(service["WatchdogSec"][0].rstrip("s")) > supervisor.heartbeat_timeout_s + supervisor.max_backoff_s + 5
+    assert unit["StartLimitIntervalSec"] == ["0"]  # never a failed unit: the sensors may come back
     assert service["User"] == ["usv-edge"] and set(service["SupplementaryGroups"][0].split()) == {"video", "dialout"}
     assert service["ProtectSystem"] == ["strict"] and service["NoNewPrivileges"] == ["yes"]
     assert set(service["ReadWritePaths"][0].split()) == {"/var/lib/usv-edge", "/var/log/usv-edge"}
