@@ -161,10 +161,12 @@ def test_georeferenced_detections_keep_the_schema_and_add_the_pose() -> None:
     assert math.isclose(json.loads(georeference_detections(payload, None, 0))["detections"][0]["range_m"], 20.0)
 
 
-def signed_packet(key: bytes, timestamp: int, lat_deg: float = 52.0, system: int = 1) -> bytes:
-    """A GLOBAL_POSITION_INT from ``system`` component 1, link 0, signed with ``key`` at ``timestamp``."""
+def signed_packet(key: bytes | None, timestamp: int, lat_deg: float = 52.0, system: int = 1) -> bytes:
+    """A GLOBAL_POSITION_INT from ``system`` component 1, link 0, signed with ``key`` at ``timestamp``
+    (unsigned when ``key`` is None)."""
     mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=1)
-    mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, timestamp
+    if key is not None:
+        mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, timestamp
     return mav.global_position_int_encode(0, int(lat_deg * 1e7), 0, 0, 0, 0, 0, 0, 0).pack(mav)
 
 
@@ -200,6 +202,8 @@ def test_genuine_replays_and_old_new_streams_are_refused() -> None:
     assert mav.parse_char(signed_packet(key, 10_000_000 - 6_000_001, system=2)).get_type() == "BAD_DATA"
     assert mav.parse_char(signed_packet(key, 10_000_000 - 5_000_000, system=3)).get_type() == "GLOBAL_POSITION_INT"
     assert (check.verified, check.replayed) == (2, 2)
+    unsigned = mav.parse_char(signed_packet(None, 0, system=4))  # an autopilot without signing
+    assert unsigned.get_type() == "BAD_DATA" and unsigned.reason == "Invalid signature", "counted like a bad one"
 
 
 def alternating(hysteresis: Hysteresis, seconds: float, step_s: float, pattern) -> list[tuple[float, FeedState]]:
