@@ -106,9 +106,9 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
     if args.config is not None:
         config = load_config(args.config)
     elif args.resume is not None:
-        from training.engine.checkpoint import load_checkpoint
+        from training.engine.checkpoint import checkpoint_config, load_checkpoint
 
-        config = load_checkpoint(args.resume).config
+        config = checkpoint_config(load_checkpoint(args.resume), args.resume)
     else:
         raise ConfigError("give --config FILE (or a bundled name such as paper or cpu-small), or --resume CKPT")
     tables = config.to_dict()
