@@ -177,7 +177,8 @@ class ContextCluster(nn.Module):
         probes = (centre_features @ head_weight).reshape(regions, heads * proposals, channels)
         offsets = (centre_features @ bias.view(heads, head_dim, 1)).reshape(regions, 1, heads * proposals)
         dots = torch.baddbmm(offsets, points, probes.transpose(1, 2))  # (R, N, H * M)
-        point_norms = F.linear(points, weight, bias).view(regions, per_region, heads, head_dim).norm(dim=-1)
+        features = F.linear(points.view(regions * per_region, channels), weight, bias)  # 2-D: one Gemm in onnxruntime
+        point_norms = features.view(regions, per_region, heads, head_dim).norm(dim=-1)
         # Each head's point norm repeated for its M centres by a 0/1 matmul: onnxruntime broadcasts
         # over an inner axis of size M six times slower.
         spread = torch.eye(heads, dtype=points.dtype, device=points.device).repeat_interleave(proposals, dim=1)
@@ -221,8 +222,13 @@ class ContextClusterBlock(nn.Module):
         # on the map: two ops less per branch.
         x = x + self.cluster(self.norm1.normalize(x), centre_pool, self.norm1, self.scale1)
         expand, activation, contract = self.mlp
-        hidden = activation(F.linear(self.norm2.normalize(x), *self.norm2.fold_into(expand.weight, expand.bias)))
-        return x + F.linear(hidden, contract.weight * self.scale2.unsqueeze(1), contract.bias * self.scale2)
+        # The MLP on a 2-D (B*T, C) view: onnxruntime then runs each Linear as one Gemm, where a 3-D
+        # input makes it a Reshape, a Gemm and a Reshape.
+        batch, tokens, channels = x.shape
+        flat = self.norm2.normalize(x).view(batch * tokens, channels)
+        hidden = activation(F.linear(flat, *self.norm2.fold_into(expand.weight, expand.bias)))
+        out = F.linear(hidden, contract.weight * self.scale2.unsqueeze(1), contract.bias * self.scale2)
+        return x + out.view(batch, tokens, channels)
 
 
 class ContextClusterStage(nn.Module):
