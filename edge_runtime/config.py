@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import enum
 import ipaddress
 import json
 import math
@@ -369,6 +370,46 @@ def config_from_toml(text: str, origin: str = "<string>", base_dir: Path | None 
     return config
 
 
+def build_typed(cls: type, tables: dict[str, Any], origin: str) -> Any:
+    """TOML tables as the frozen dataclass ``cls``, with every check and message of this loader
+    (dotted field paths, did-you-mean); a key the tables leave out takes the dataclass's own
+    default. The training configs load through this, so both packages share one engine."""
+    if not isinstance(tables, dict):
+        raise ConfigError(f"{origin}: expected a table, got {_describe(tables)}")
+    builder = _Builder(origin, None)
+    return builder.build(cls, builder.merge(defaults_of(cls), tables, cls, ""), "")
+
+
+def as_tables(record: Any) -> dict[str, Any]:
+    """A dataclass as nested TOML tables (tuples as lists, enums as values): what ``build_typed`` reads."""
+    return _as_toml(dataclasses.asdict(record))
+
+
+def defaults_of(cls: type) -> dict[str, Any]:
+    """The dataclass's field defaults as nested tables (nested records as their own defaults)."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    tables: dict[str, Any] = {}
+    for item in dataclasses.fields(cls):
+        kind = _strip(hints[item.name])
+        if item.default is not dataclasses.MISSING:
+            default = item.default
+        elif item.default_factory is not dataclasses.MISSING:
+            default = item.default_factory()
+        else:
+            continue
+        tables[item.name] = defaults_of(kind) if dataclasses.is_dataclass(kind) else _as_toml(default)
+    return tables
+
+
+def _as_toml(value: Any) -> Any:
+    """A Python default as TOML would hold it: tuples as lists, enums as their values."""
+    if isinstance(value, (tuple, list)):
+        return [_as_toml(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _as_toml(v) for k, v in value.items()}
+    return value.value if isinstance(value, enum.Enum) else value
+
+
 def _parse(text: str, origin: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
@@ -435,7 +476,11 @@ class _Builder:
             else:
                 value, from_file = raw if isinstance(raw, tuple) else (raw, False)
                 values[item.name] = self.value(hints[item.name], value, dotted, from_file)
-        return cls(**values)
+        try:
+            return cls(**values)
+        except (TypeError, ValueError) as error:  # the record's own checks (its __post_init__)
+            where = f"{prefix[:-1]}: " if prefix else ""
+            raise ConfigError(f"{self.origin}: {where}{error}") from None
 
     def value(self, hint: Any, value: Any, dotted: str, from_file: bool) -> Any:
         check = next((m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Check)), None)
@@ -458,14 +503,38 @@ def _strip(hint: Any) -> Any:
 
 
 def _type_word(kind: Any) -> str:
-    return "a list of strings" if typing.get_origin(kind) is tuple else TYPE_WORDS[kind]
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return f"a list of {_type_word(args[0]).removeprefix('a ').removeprefix('an ')}s"
+    if origin is tuple:
+        return f"a list of {len(args)} values ({', '.join(_type_word(a) for a in args)})"
+    if origin is dict:
+        return f"a table of {_type_word(args[1]).removeprefix('a ').removeprefix('an ')}s"
+    if isinstance(kind, type) and issubclass(kind, enum.Enum):
+        return "one of " + ", ".join(f'"{member.value}"' for member in kind)
+    return "any value" if kind is Any else TYPE_WORDS[kind]
 
 
 def _convert(kind: Any, value: Any) -> Any:
     """The value as ``kind``, or None when it is not one (TOML integers are fine as floats)."""
-    if typing.get_origin(kind) is tuple:
-        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
-        return tuple(value) if ok else None
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            return None
+        kinds = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
+        if len(kinds) != len(value):
+            return None
+        items = [_convert(k, v) for k, v in zip(kinds, value)]
+        return None if any(item is None for item in items) else tuple(items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            return None
+        items = {str(k): _convert(args[1], v) for k, v in value.items()}
+        return None if any(item is None for item in items.values()) else items
+    if kind is Any:
+        return value
+    if isinstance(kind, type) and issubclass(kind, enum.Enum):
+        return kind(value) if value in {member.value for member in kind} else None
     if kind is bool:
         return value if isinstance(value, bool) else None
     if kind is int:
@@ -514,3 +583,4 @@ def _check_combinations(config: RuntimeConfig, origin: str) -> None:
 def as_dict(config: RuntimeConfig) -> dict[str, Any]:
     """Plain dict of the configuration (for the config queryable and the logs)."""
     return dataclasses.asdict(config)
+

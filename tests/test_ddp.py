@@ -46,8 +46,8 @@ def test_two_gloo_processes_train_and_checkpoint(tmp_path: Path) -> None:
     assert result.stdout.count("stopped by --max-iters after 2 steps") == 1  # rank 0 reports, rank 1 does not
 
     checkpoint = load_checkpoint(out / "last.pt")
-    assert checkpoint["world_size"] == 2 and checkpoint["step"] == 2
-    assert checkpoint["ema_updates"] == 2 and not any(name.startswith("module.") for name in checkpoint["model"])
-    assert all(torch.isfinite(value).all() for value in checkpoint["model"].values() if value.is_floating_point())
+    assert checkpoint.world_size == 2 and checkpoint.step == 2
+    assert checkpoint.ema_updates == 2 and not any(name.startswith("module.") for name in checkpoint.model)
+    assert all(torch.isfinite(value).all() for value in checkpoint.model.values() if value.is_floating_point())
     (row,) = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert row["step"] == 2 and "val/map50_95" in row  # rank 0 validated while rank 1 waited

@@ -16,7 +16,6 @@ from helpers import write_root
 from torch import Tensor, nn
 
 from edge_runtime.postprocess import Detections
-from edge_runtime.preprocess.revp import RevpConfig
 from edge_runtime.waterscenes.schema import (
     DETECTION_CLASSES,
     SEMANTIC_CLASSES,
@@ -28,7 +27,7 @@ from edge_runtime.waterscenes.schema import (
 )
 from training import cli as train_cli
 from training.data import WaterScenesDataset, build_loader
-from training.engine.checkpoint import save_checkpoint
+from training.engine.checkpoint import Checkpoint, save_checkpoint
 from training.engine.config import ExperimentConfig
 from training.evaluation.coco import CocoEvaluation
 from training.evaluation.conditions import frames_where, frames_with_small_objects, is_dark, is_dim
@@ -340,12 +339,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     nano model at 64x64."""
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("run") / "best.pt"
-    config = ExperimentConfig().replace("data", input_size=INPUT_SIZE, revp=RevpConfig().to_dict())
-    save_checkpoint(path, {
-        "model": build_model("asy-vrnet-nano").state_dict(), "ema": None, "optimizer": {}, "scheduler": {},
-        "scaler": {}, "weighting": {}, "rng": {}, "epoch": 0, "step": 0, "metrics": {}, "best_metric": None,
-        "config": config.to_dict(),
-    })
+    config = ExperimentConfig().replace("data", input_size=INPUT_SIZE)
+    save_checkpoint(path, Checkpoint.of_weights(build_model("asy-vrnet-nano").state_dict(), config))
     return path
 
 

@@ -11,10 +11,9 @@ import cv2
 import numpy as np
 import torch
 
-from edge_runtime.preprocess.revp import RevpConfig
 from training import cli as train_cli
 from training.data.normalize import normalize_images
-from training.engine.checkpoint import save_checkpoint
+from training.engine.checkpoint import Checkpoint, save_checkpoint
 from training.engine.config import ExperimentConfig
 from training.model import build_model
 from training.model.activity import residual_shares
@@ -45,12 +44,9 @@ def test_share_follows_the_layer_scale_a_block_starts_with() -> None:
 
 def save_untrained(path: Path, layer_scale: float) -> Path:
     config = ExperimentConfig().replace("model", switches={"layer_scale": layer_scale})
-    config = config.replace("data", input_size=[64, 64], revp=RevpConfig().to_dict())
+    config = config.replace("data", input_size=[64, 64])
     network = build_model("asy-vrnet-nano", seed=1, layer_scale=layer_scale)
-    save_checkpoint(path, {
-        "model": network.state_dict(), "ema": None, "optimizer": {}, "scheduler": {}, "scaler": {}, "weighting": {},
-        "rng": {}, "epoch": 1, "step": 10, "metrics": {}, "best_metric": None, "config": config.to_dict(),
-    })
+    save_checkpoint(path, Checkpoint.of_weights(network.state_dict(), config, epoch=1, step=10))
     return path
 
 

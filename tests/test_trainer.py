@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import os
-import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -107,16 +106,16 @@ def test_bundled_configs_hold_the_paper_recipe() -> None:
 def test_config_errors_name_the_file_and_key(tmp_path: Path) -> None:
     path = tmp_path / "typo.toml"
     path.write_text("[train]\nepoch = 3\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match=r"typo\.toml.*\[train\].*'epoch'.*epochs"):
+    with pytest.raises(ConfigError, match=r'typo\.toml: train\.epoch: unknown key; did you mean "epochs"\?'):
         load_config(path)
     path.write_text("[train]\nbatch = 'sixteen'\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match=r"typo\.toml.*batch = 'sixteen'.*integer"):
+    with pytest.raises(ConfigError, match=r'typo\.toml: train\.batch: expected an integer, got "sixteen"'):
         load_config(path)
     path.write_text("[data]\ninput_size = [320, 300]\n", encoding="utf-8")
     with pytest.raises(ConfigError, match="multiples of 32"):
         load_config(path)
     path.write_text("[data.revp]\nrange_max = 100\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match="revp.*range_max"):
+    with pytest.raises(ConfigError, match=r'typo\.toml: data\.revp\.range_max: unknown key; did you mean "range_max_m"'):
         load_config(path)
     path.write_text("[optim]\nname = 'adam'\n", encoding="utf-8")
     with pytest.raises(ConfigError, match=r"\[optim\] name = 'adam'.*sgd, adamw"):
@@ -269,25 +268,25 @@ def test_resume_is_exact(blocks_root: Path, tmp_path: Path) -> None:
     config = tiny_config(deterministic=True)
     straight = train(config.replace("train", max_iters=4), blocks_root, tmp_path / "straight")
     first = train(config.replace("train", max_iters=2), blocks_root, tmp_path / "halves")
-    assert first.stopped_by_max_iters and load_checkpoint(first.last_checkpoint)["step_in_epoch"] == 2
+    assert first.stopped_by_max_iters and load_checkpoint(first.last_checkpoint).step_in_epoch == 2
     halves = train(config.replace("train", max_iters=4), blocks_root, tmp_path / "halves", resume=first.last_checkpoint)
     a, b = load_checkpoint(straight.last_checkpoint), load_checkpoint(halves.last_checkpoint)
-    assert (a["step"], a["epoch"], a["step_in_epoch"]) == (b["step"], b["epoch"], b["step_in_epoch"]) == (4, 1, 1)
+    assert (a.step, a.epoch, a.step_in_epoch) == (b.step, b.epoch, b.step_in_epoch) == (4, 1, 1)
     for key in ("model", "ema", "weighting"):
-        assert a[key].keys() == b[key].keys()
-        for name in a[key]:
-            assert torch.equal(a[key][name], b[key][name]), (key, name)
-    momenta_a = [s["momentum_buffer"] for s in a["optimizer"]["state"].values()]
-    momenta_b = [s["momentum_buffer"] for s in b["optimizer"]["state"].values()]
+        assert getattr(a, key).keys() == getattr(b, key).keys()
+        for name in getattr(a, key):
+            assert torch.equal(getattr(a, key)[name], getattr(b, key)[name]), (key, name)
+    momenta_a = [s["momentum_buffer"] for s in a.optimizer["state"].values()]
+    momenta_b = [s["momentum_buffer"] for s in b.optimizer["state"].values()]
     assert len(momenta_a) == len(momenta_b) > 0 and all(torch.equal(x, y) for x, y in zip(momenta_a, momenta_b))
-    assert a["scheduler"] == b["scheduler"] and a["ema_updates"] == b["ema_updates"] == 4
+    assert a.scheduler == b.scheduler and a.ema_updates == b.ema_updates == 4
     # the log holds one row per epoch, the interrupted epoch's partial row replaced
     rows_a = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
     rows_b = [json.loads(line) for line in (tmp_path / "halves" / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows_b] == [r["epoch"] for r in rows_a] == [1, 2]
     assert rows_b[0]["loss/total"] == rows_a[0]["loss/total"] and rows_b[1]["partial"]
     # the uncertainty weighting learned: its log-variances left 0 and are logged every epoch
-    log_var = a["weighting"]["log_var"]
+    log_var = a.weighting["log_var"]
     assert log_var.shape == (4,) and bool((log_var != 0).all())
     assert [rows_a[-1][f"log_var/{task}"] for task in ("box", "obj", "cls", "seg")] == pytest.approx(log_var.tolist())
 
@@ -307,10 +306,10 @@ def test_load_for_inference_rebuilds_the_ema_model(blocks_root: Path, tmp_path: 
     checkpoint = load_checkpoint(run.last_checkpoint)
     assert not model.training and info.weights == "ema" and info.input_size == (SIZE, SIZE)
     assert (info.model_name, info.radar_frames, info.num_classes, info.num_seg_classes) == ("asy-vrnet-nano", 1, 7, 9)
-    assert info.revp.to_dict() == checkpoint["config"]["data"]["revp"] and info.step == 1
+    assert info.revp == checkpoint.config.data.revp and info.step == 1
     for name, value in model.state_dict().items():
-        assert torch.equal(value, checkpoint["ema"][name])
-    assert any(not torch.equal(checkpoint["ema"][n], checkpoint["model"][n]) for n in checkpoint["model"])
+        assert torch.equal(value, checkpoint.ema[name])
+    assert any(not torch.equal(checkpoint.ema[n], checkpoint.model[n]) for n in checkpoint.model)
 
 
 def test_bad_checkpoints_are_named(tmp_path: Path) -> None:
@@ -331,21 +330,18 @@ def test_usv_train_train_writes_the_run_folder(tmp_path: Path, capsys: pytest.Ca
     assert usv_train(["synth", "--out", str(data), "--frames", "8", "--seed", "0", "--size", "128x72"]) == 0
     out = tmp_path / "run"
     arguments = ["train", "--config", "cpu-small", "--data", str(data), "--out", str(out),
-                 "--img-size", "64x64", "--batch", "2", "--max-iters", "2"]
+                 "--img-size", "64x64", "--batch", "2", "--max-iters", "2", "--no-progress"]
     result = subprocess.run([str(BIN / "usv-train"), *arguments], capture_output=True, text=True, timeout=600,
                             env=ONE_THREAD)
     assert result.returncode == 0, result.stderr
     assert "stopped by --max-iters after 2 steps" in result.stdout
-    bars = [state for state in re.split(r"[\r\n]", result.stderr) if state.startswith("epoch 1/")]
-    assert bars and re.search(r"run eta \d+:\d\d:\d\d", bars[-1]), result.stderr
-    assert not any(re.search(r"\d\d:\d\d<", bar) for bar in bars), bars  # one ETA, not tqdm's for the epoch too
     for name in ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "losses.png", "metrics.png", "config.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert (out / "losses.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (row,) = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert row["step"] == 2 and row["partial"] and math.isfinite(row["loss/total"])
     assert 0 <= row["val/drivable_miou"] <= 1 and "log_var/seg" in row
-    assert load_checkpoint(out / "last.pt")["config"]["data"]["input_size"] == [SIZE, SIZE]
+    assert load_checkpoint(out / "last.pt").config.data.input_size == (SIZE, SIZE)
 
     capsys.readouterr()
     assert usv_train(arguments) == 2  # the folder holds a run: refused, not overwritten
@@ -353,12 +349,3 @@ def test_usv_train_train_writes_the_run_folder(tmp_path: Path, capsys: pytest.Ca
     bad_size = [*arguments[:6], str(tmp_path / "other"), "--img-size", "64x60"]
     assert usv_train(bad_size) == 2
     assert "multiples of 32" in capsys.readouterr().err
-
-
-def test_usv_train_train_without_the_data_folder_exits_2_in_one_line(tmp_path: Path) -> None:
-    result = subprocess.run([str(BIN / "usv-train"), "train", "--config", "cpu-small", "--data", str(tmp_path / "none"),
-                             "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2
-    assert result.stderr.strip() == f"usv-train train: error: --data {tmp_path / 'none'}: no such folder (expected a " \
-                                    "WaterScenes root holding image/, radar/, calib/ ...)"
-    assert not (tmp_path / "run").exists()

@@ -47,9 +47,6 @@ the global batch, split over the processes:
 """
 
 EXAMPLES = """\
-exit status: 0 trained (or stopped by --max-iters), 1 training failed (a non-finite loss),
-2 unusable arguments, config, checkpoint or data.
-
 examples:
   usv-train train --config paper --data /data/WaterScenes --out runs/paper
   usv-train train --config cpu-small --data synth --out runs/smoke --max-iters 20
@@ -106,9 +103,9 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
     if args.config is not None:
         config = load_config(args.config)
     elif args.resume is not None:
-        from training.engine.checkpoint import checkpoint_config, load_checkpoint
+        from training.engine.checkpoint import load_checkpoint
 
-        config = checkpoint_config(load_checkpoint(args.resume), args.resume)
+        config = load_checkpoint(args.resume).config
     else:
         raise ConfigError("give --config FILE (or a bundled name such as paper or cpu-small), or --resume CKPT")
     tables = config.to_dict()
@@ -137,13 +134,6 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
 
 def run(args: argparse.Namespace) -> int:
     from edge_runtime.waterscenes.formats import FormatError
-    from edge_runtime.waterscenes.reader import WaterScenes
-
-    try:  # before torch loads: a wrong --data is said in a second, not after the import
-        WaterScenes(args.data)
-    except (FileNotFoundError, FormatError) as error:
-        print(f"usv-train train: error: --data {error}", file=sys.stderr)
-        return 2
     from training.engine.checkpoint import CheckpointError
     from training.engine.trainer import NonFiniteLossError, Trainer
 
@@ -157,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         result = trainer.fit()
     except (ConfigError, CheckpointError, FormatError, NonFiniteLossError, OSError, ValueError) as error:
         print(f"usv-train train: error: {error}", file=sys.stderr)
-        return 1 if isinstance(error, NonFiniteLossError) else 2
+        return 2 if isinstance(error, ConfigError) else 1
     if is_main:
         how = "stopped by --max-iters" if result.stopped_by_max_iters else "finished"
         print(f"{how} after {result.steps} steps ({result.epochs_completed} full epochs)")

@@ -2,10 +2,13 @@
 
 A config is plain data end to end: the TOML file, ``ExperimentConfig.to_dict()`` (stored in every
 checkpoint, so a checkpoint rebuilds its own model) and ``ExperimentConfig.from_dict()`` are the
-same nested tables. Loading is strict: an unknown section or key, or a value of the wrong type, is
-an error naming the file and the key, because a misspelt key silently left at its default trains
-a different model than the one asked for. Sizes are (width, height) as everywhere in Python; the
-command line writes them HxW.
+same nested tables. Loading goes through the runtime's engine (``edge_runtime.config.build_typed``):
+an unknown section or key (with a did-you-mean), or a value of the wrong type, is an error naming
+the file and the dotted key, because a misspelt key silently left at its default trains a
+different model than the one asked for. ``[model.switches]``, ``[data.augment_options]`` and
+``[data.revp]`` are typed records (``ModelSwitches``, ``AugmentConfig``, ``RevpConfig``): a file
+states only the keys it changes. Sizes are (width, height) as everywhere in Python; the command
+line writes them HxW.
 """
 
 from __future__ import annotations
@@ -13,14 +16,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from edge_runtime.config import ConfigError, as_tables, build_typed
 from edge_runtime.model_metadata import json_form
 from edge_runtime.preprocess.revp import RevpConfig
-from training.model.config import MODEL_NAMES
+from training.data.augment import AugmentConfig
+from training.model.config import MODEL_NAMES, ModelSwitches, model_config
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 PRECISIONS = ("auto", "fp32", "fp16", "bf16")
@@ -31,16 +35,12 @@ OPTIMIZERS = ("sgd", "adamw")
 HEADLINE_METRICS = ("map50_95", "map50", "ar50_95", "object_miou", "drivable_miou")
 
 
-class ConfigError(ValueError):
-    """A config file or override that cannot be used; the message says where and how to fix it."""
-
-
 @dataclass(frozen=True)
 class ModelSection:
     name: str = "asy-vrnet-nano"
     num_classes: int = 7
     num_seg_classes: int = 9
-    switches: dict[str, Any] = field(default_factory=dict)  # build_model ablation switches
+    switches: ModelSwitches = field(default_factory=ModelSwitches)  # build_model's switches; defaults: the paper's model
 
 
 @dataclass(frozen=True)
@@ -51,8 +51,8 @@ class DataSection:
     val_split: str = "val"
     workers: int = 4
     augment: bool = True
-    augment_options: dict[str, Any] = field(default_factory=dict)  # AugmentConfig fields
-    revp: dict[str, Any] = field(default_factory=dict)  # RevpConfig fields; empty = its defaults
+    augment_options: AugmentConfig = field(default_factory=AugmentConfig)
+    revp: RevpConfig = field(default_factory=RevpConfig)  # every key stored: a checkpoint never depends on defaults
 
 
 @dataclass(frozen=True)
@@ -121,84 +121,20 @@ class ExperimentConfig:
         check(self)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        """Plain nested data (lists for tuples): TOML-, JSON- and torch.save-safe."""
-        return {name: json_form(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}
+        """Plain nested data (lists for tuples, values for enums): TOML-, JSON- and torch.save-safe."""
+        return as_tables(self)
 
     @classmethod
     def from_dict(cls, tables: dict[str, Any], source: str = "config") -> "ExperimentConfig":
         """Strict: unknown sections and keys and mistyped values raise ConfigError naming ``source``."""
-        if not isinstance(tables, dict):
-            raise ConfigError(f"{source}: expected a table of sections, got {type(tables).__name__}")
-        unknown = sorted(set(tables) - set(SECTIONS))
-        if unknown:
-            raise ConfigError(f"{source}: unknown section(s) {unknown}; sections are {list(SECTIONS)}")
-        sections = {}
-        for name, section_type in SECTIONS.items():
-            table = tables.get(name, {})
-            if not isinstance(table, dict):
-                raise ConfigError(f"{source}: [{name}] must be a table, got {table!r}")
-            sections[name] = _section(section_type, table, f"{source}: [{name}]")
-        try:
-            return cls(**sections)
-        except ConfigError as error:
-            raise ConfigError(f"{source}: {error}") from None
+        return build_typed(cls, tables, source)
 
     def replace(self, section: str, **values: Any) -> "ExperimentConfig":
         """A copy with some keys of one section changed (and checked)."""
         tables = self.to_dict()
-        tables[section].update(json_form(values))
+        tables[section].update({key: as_tables(value) if dataclasses.is_dataclass(value) else json_form(value)
+                                for key, value in values.items()})
         return ExperimentConfig.from_dict(tables, source="override")
-
-
-def _section(section_type: type, table: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(section_type)
-    names = [f.name for f in dataclasses.fields(section_type)]
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {', '.join(names)}")
-    values = {key: _coerce(value, hints[key], f"{where} {key}") for key, value in table.items()}
-    return section_type(**values)
-
-
-def _coerce(value: Any, annotation: Any, where: str) -> Any:
-    """Check one TOML value against a field's annotation (TOML ints are accepted as floats)."""
-    origin = typing.get_origin(annotation)
-    if annotation is bool:
-        if isinstance(value, bool):
-            return value
-    elif annotation is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif annotation is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif annotation is str:
-        if isinstance(value, str):
-            return value
-    elif origin is tuple:
-        args = typing.get_args(annotation)
-        if isinstance(value, (list, tuple)):
-            if len(args) == 2 and args[1] is Ellipsis:
-                return tuple(_coerce(v, args[0], where) for v in value)
-            if len(value) == len(args):
-                return tuple(_coerce(v, a, where) for v, a in zip(value, args))
-    elif origin is dict:
-        value_type = typing.get_args(annotation)[1]
-        if isinstance(value, dict):
-            return {k: v if value_type is Any else _coerce(v, value_type, f"{where}.{k}") for k, v in value.items()}
-    raise ConfigError(f"{where} = {value!r}: expected {_describe(annotation)}")
-
-
-def _describe(annotation: Any) -> str:
-    origin = typing.get_origin(annotation)
-    if origin is tuple:
-        args = typing.get_args(annotation)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_describe(args[0])}"
-        return f"a list of {len(args)} values ({', '.join(_describe(a) for a in args)})"
-    if origin is dict:
-        return "a table"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(annotation, str(annotation))
 
 
 def check(config: ExperimentConfig) -> None:
@@ -215,9 +151,9 @@ def check(config: ExperimentConfig) -> None:
     if data.radar_frames not in RADAR_FRAME_CHOICES:
         problems.append(f"[data] radar_frames = {data.radar_frames}: choose one of {RADAR_FRAME_CHOICES}")
     try:
-        revp_config(data)
+        model_config(model.name, model.num_classes, model.num_seg_classes, **dataclasses.asdict(model.switches))
     except (TypeError, ValueError) as error:
-        problems.append(f"[data] revp: {error}")
+        problems.append(f"[model] switches: {error}")
     if data.workers < 0:
         problems.append(f"[data] workers = {data.workers}: must be >= 0 (0 loads in the main process)")
     if train.epochs < 1 or train.batch < 1 or train.max_iters < 0 or train.val_every < 0 or train.seed < 0:
@@ -247,11 +183,6 @@ def check(config: ExperimentConfig) -> None:
         problems.append(f"[loss] l1_last_epochs = {loss.l1_last_epochs}: must be >= 0")
     if problems:
         raise ConfigError("; ".join(problems))
-
-
-def revp_config(data: DataSection) -> RevpConfig:
-    """The REVP constants of a run; ``[data.revp]`` lists only the keys it changes."""
-    return RevpConfig(**data.revp)
 
 
 def resolve_config_path(name_or_path: str | Path) -> Path:

@@ -29,13 +29,13 @@ from torch import nn
 from tqdm import tqdm
 
 from training.engine.checkpoint import (
+    Checkpoint,
     CheckpointError,
     build_model_from_config,
-    checkpoint_config,
     load_checkpoint,
     save_checkpoint,
 )
-from training.engine.config import ConfigError, ExperimentConfig, revp_config
+from training.engine.config import ConfigError, ExperimentConfig
 from training.engine.distributed import (
     all_reduce_sum,
     average_gradients,
@@ -59,8 +59,6 @@ RESUMABLE_CHANGES = {
     ("train", "progress"), ("train", "best_metric"), ("data", "workers"), ("data", "val_split"),
 }
 LOSS_TERMS = ("total", "box", "obj", "cls", "seg", "l1")
-# tqdm's bar without its own remaining time (that of the epoch, which disagreed with the run's ETA)
-EPOCH_BAR = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -152,8 +150,7 @@ class Trainer:
     ) -> None:
         self.device = resolve_device(config.train.device)
         self.autocast_dtype = resolve_precision(config.train.precision, self.device)
-        # every REVP key written out: the checkpoint must not depend on this version's defaults
-        self.config = config = config.replace("data", revp=revp_config(config.data).to_dict())
+        self.config = config
         self.run_dir = Path(run_dir)
         self.context = setup_distributed(self.device.type)
         if self.context.enabled and self.device.type == "cuda":
@@ -179,7 +176,7 @@ class Trainer:
             (self.run_dir / CONFIG_RECORD).write_text(json.dumps(config.to_dict(), indent=2), encoding="utf-8")
             self.log = MetricsLog(self.run_dir, keep_epochs=self.epoch)
 
-    def _checkpoint_to_resume(self, resume: str | Path | None) -> dict[str, Any] | None:
+    def _checkpoint_to_resume(self, resume: str | Path | None) -> Checkpoint | None:
         """The checkpoint to continue, if its recipe matches; a fresh run never overwrites a run."""
         if resume is None:
             if (self.run_dir / LAST_CHECKPOINT).exists():
@@ -189,7 +186,7 @@ class Trainer:
                 )
             return None
         checkpoint = load_checkpoint(resume, "cpu")
-        differences = config_differences(checkpoint_config(checkpoint, resume), self.config)
+        differences = config_differences(checkpoint.config, self.config)
         if differences:
             raise CheckpointError(
                 f"{resume}: resuming would change how the run trains ({'; '.join(differences)}); "
@@ -198,13 +195,12 @@ class Trainer:
         return checkpoint
 
     def _build_data(self, data_root: str | Path) -> None:
-        from training.data import AugmentConfig, WaterScenesDataset, build_loader
+        from training.data import WaterScenesDataset, build_loader
 
         data, train = self.config.data, self.config.train
-        revp = revp_config(data)
-        augment = AugmentConfig.from_dict(data.augment_options) if data.augment else None
+        augment = data.augment_options if data.augment else None
         self.train_set = WaterScenesDataset(
-            data_root, data.train_split, data.input_size, data.radar_frames, revp, augment, train.seed
+            data_root, data.train_split, data.input_size, data.radar_frames, data.revp, augment, train.seed
         )
         batch = train.batch // self.context.world_size
         pin = self.device.type == "cuda"
@@ -217,7 +213,7 @@ class Trainer:
         if train.val_every and self.context.is_main:
             try:
                 val_set = WaterScenesDataset(
-                    data_root, data.val_split, data.input_size, data.radar_frames, revp, None, train.seed
+                    data_root, data.val_split, data.input_size, data.radar_frames, data.revp, None, train.seed
                 )
             except ValueError as error:
                 raise ConfigError(f"validation split: {error}; or train without validation: --val-every 0") from None
@@ -251,42 +247,42 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.autocast_dtype == torch.float16)
 
     # ---- state -------------------------------------------------------------------------------
-    def _restore(self, checkpoint: dict[str, Any]) -> None:
-        unwrap_model(self.model).load_state_dict(checkpoint["model"])
+    def _restore(self, checkpoint: Checkpoint) -> None:
+        unwrap_model(self.model).load_state_dict(checkpoint.model)
         if self.ema is not None:  # the configs match, so the checkpoint has EMA weights too
-            self.ema.load_state_dict(checkpoint["ema"], int(checkpoint["ema_updates"]))
-        self.optimizer.load_state_dict(checkpoint["optimizer"])
-        self.schedule.load_state_dict(checkpoint["scheduler"])
-        self.scaler.load_state_dict(checkpoint["scaler"])
-        self.weighting.load_state_dict(checkpoint["weighting"])
-        restore_rng(checkpoint["rng"])
-        self.epoch = int(checkpoint["epoch"])
-        self.step_in_epoch = int(checkpoint["step_in_epoch"])
-        self.step = int(checkpoint["step"])
-        self.running = dict(checkpoint["running"])
-        self.best_metric = checkpoint["best_metric"]
-        self.metrics = dict(checkpoint["metrics"])
+            self.ema.load_state_dict(checkpoint.ema, checkpoint.ema_updates)
+        self.optimizer.load_state_dict(checkpoint.optimizer)
+        self.schedule.load_state_dict(checkpoint.scheduler)
+        self.scaler.load_state_dict(checkpoint.scaler)
+        self.weighting.load_state_dict(checkpoint.weighting)
+        restore_rng(checkpoint.rng)
+        self.epoch = checkpoint.epoch
+        self.step_in_epoch = checkpoint.step_in_epoch
+        self.step = checkpoint.step
+        self.running = dict(checkpoint.running)
+        self.best_metric = checkpoint.best_metric
+        self.metrics = dict(checkpoint.metrics)
 
-    def state(self) -> dict[str, Any]:
-        """The checkpoint dict of the current moment (its keys: engine/checkpoint.py)."""
-        return {
-            "model": unwrap_model(self.model).state_dict(),
-            "ema": self.ema.state_dict() if self.ema is not None else None,
-            "ema_updates": self.ema.updates if self.ema is not None else 0,
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.schedule.state_dict(),
-            "scaler": self.scaler.state_dict(),
-            "weighting": self.weighting.state_dict(),
-            "rng": capture_rng(),
-            "epoch": self.epoch,
-            "step_in_epoch": self.step_in_epoch,
-            "step": self.step,
-            "running": dict(self.running),
-            "metrics": dict(self.metrics),
-            "best_metric": self.best_metric,
-            "config": self.config.to_dict(),
-            "world_size": self.context.world_size,
-        }
+    def state(self) -> Checkpoint:
+        """The checkpoint of the current moment."""
+        return Checkpoint(
+            model=unwrap_model(self.model).state_dict(),
+            ema=self.ema.state_dict() if self.ema is not None else None,
+            ema_updates=self.ema.updates if self.ema is not None else 0,
+            optimizer=self.optimizer.state_dict(),
+            scheduler=self.schedule.state_dict(),
+            scaler=self.scaler.state_dict(),
+            weighting=self.weighting.state_dict(),
+            rng=capture_rng(),
+            epoch=self.epoch,
+            step_in_epoch=self.step_in_epoch,
+            step=self.step,
+            running=dict(self.running),
+            metrics=dict(self.metrics),
+            best_metric=self.best_metric,
+            config=self.config,
+            world_size=self.context.world_size,
+        )
 
     # ---- one step ----------------------------------------------------------------------------
     def train_step(self, batch: Any) -> dict[str, float]:
@@ -424,7 +420,7 @@ class Trainer:
                 self.detection_loss.use_l1 = self.epoch >= train.epochs - self.config.loss.l1_last_epochs
                 epoch_started = time.perf_counter()
                 bar = tqdm(total=self.iters_per_epoch, initial=self.step_in_epoch, unit="step",
-                           desc=f"epoch {self.epoch + 1}/{train.epochs}", bar_format=EPOCH_BAR,
+                           desc=f"epoch {self.epoch + 1}/{train.epochs}",
                            disable=not (train.progress and self.context.is_main))
                 with bar:
                     for batch in self._epoch_batches():
@@ -452,8 +448,6 @@ class Trainer:
 
     @staticmethod
     def _postfix(result: dict[str, float], eta_seconds: float) -> str:
-        """The losses and the one ETA: the whole run's remaining steps at the run's mean time per step
-        so far (validation included), not tqdm's own for the epoch."""
         terms = " ".join(f"{name} {result[name]:.3f}" for name in LOSS_TERMS if name in result)
         hours, rest = divmod(int(eta_seconds), 3600)
         return f"{terms} | run eta {hours}:{rest // 60:02d}:{rest % 60:02d}"

@@ -153,16 +153,16 @@ def untrained_network(
     """A randomly initialised model (seeded, global RNG untouched; ``switches``: ModelConfig fields)
     and the info a checkpoint would give: for timing and for tests before any training has run."""
     from training.engine.checkpoint import build_model_from_config
-    from training.engine.config import DataSection, ExperimentConfig, ModelSection, revp_config
+    from training.engine.config import ExperimentConfig
 
-    config = ExperimentConfig(model=ModelSection(name=name, switches=dict(switches or {})),
-                              data=DataSection(input_size=tuple(input_size)))
+    config = ExperimentConfig().replace("model", name=name, switches=dict(switches or {}))
+    config = config.replace("data", input_size=list(input_size))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         network = build_model_from_config(config).eval()
     info = CheckpointInfo(
         model_name=name, input_size=config.data.input_size, radar_frames=config.data.radar_frames,
-        revp=revp_config(config.data), num_classes=config.model.num_classes,
+        revp=config.data.revp, num_classes=config.model.num_classes,
         num_seg_classes=config.model.num_seg_classes, metrics={}, config=config.to_dict(), epoch=0, step=0,
         best_metric=None, weights="untrained",
     )

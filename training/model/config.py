@@ -8,6 +8,7 @@ whose nano size (width 0.25, 320x320) is the paper's 4.12 M parameters / 3.26 GF
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -176,7 +177,7 @@ def model_config(name: str, num_classes: int = 7, num_seg_classes: int = 9, **sw
     """The config of a named size with any field overridden; unknown names and fields are errors."""
     if name not in WIDTHS:
         raise ValueError(f"unknown model name {name!r}: choose one of {', '.join(MODEL_NAMES)}")
-    known = {f.name for f in dataclasses.fields(ModelConfig)} - {"name", "width", "num_classes", "num_seg_classes"}
+    known = {f.name for f in dataclasses.fields(ModelConfig)} - set(SIZE_FIELDS)
     unknown = sorted(set(switches) - known)
     if unknown:
         raise TypeError(
@@ -185,3 +186,15 @@ def model_config(name: str, num_classes: int = 7, num_seg_classes: int = 9, **sw
     return ModelConfig(
         name=name, width=WIDTHS[name], num_classes=num_classes, num_seg_classes=num_seg_classes, **switches
     )
+
+
+SIZE_FIELDS = ("name", "width", "num_classes", "num_seg_classes")  # from the size table and the data, not switches
+
+# The ModelConfig fields a run may switch (ablations, speed options, architecture constants), with
+# ModelConfig's types and defaults: the typed ``[model.switches]`` of an experiment config.
+ModelSwitches = dataclasses.make_dataclass(
+    "ModelSwitches",
+    [(f.name, typing.get_type_hints(ModelConfig)[f.name], dataclasses.field(default=f.default))
+     for f in dataclasses.fields(ModelConfig) if f.name not in SIZE_FIELDS],
+    frozen=True, namespace={"__module__": __name__},
+)
