@@ -3,8 +3,9 @@
 The pipeline is measured with both off and with both on ([dashboard] on free loopback ports,
 [recorder] into a temporary folder), alternating for ``rounds`` rounds in one run, so the two
 see the same machine. Reported: each condition's frame rate and capture-to-zenoh p50 (the
-median over its rounds), their ratios on / off (the target: both within 5 %), and the CPU the
-dashboard and recorder processes used.
+median over its rounds), their ratios on / off, and the CPU the dashboard and recorder processes
+used. The targets say the views must not slow perception: the rate on at least 95 % of off, the p50
+at most 105 % (faster with the views on is noise, and says how large the noise is).
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ def compare_views(config: RuntimeConfig, duration_s: float, rounds: int, progres
         "on": summary["on"],
         "on_over_off": {"frames_per_s": rate_ratio, "latency_p50": p50_ratio},
         "views_cpu_percent": cpu,
-        "targets": {"rate_within_5pct": None if rate_ratio is None else abs(rate_ratio - 1) <= TOLERANCE,
-                    "p50_within_5pct": None if p50_ratio is None else abs(p50_ratio - 1) <= TOLERANCE},
+        "targets": {"rate_not_5pct_lower": None if rate_ratio is None else rate_ratio >= 1 - TOLERANCE,
+                    "p50_not_5pct_higher": None if p50_ratio is None else p50_ratio <= 1 + TOLERANCE},
         "runs": runs,
     }
 

@@ -23,6 +23,7 @@ from edge_runtime.outputs.zenoh_session import zenoh_config
 
 RING_SAMPLES = 256
 INFO_TIMEOUT_S = 2.0
+INFO_RETRY_S = 5.0
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,8 @@ class RuntimeFeed:
         except zenoh.ZError as error:
             raise RuntimeError(f"cannot open a zenoh session to {', '.join(self.connect)}: {error}") from None
         self.subscriber = self.session.declare_subscriber(f"{prefix}/**", zenoh.handlers.RingChannel(RING_SAMPLES))
+        self.info: InfoMsg | None = None
+        self._next_info = 0.0
 
     def drain(self) -> list[Sample]:
         samples = []
@@ -81,15 +84,18 @@ class RuntimeFeed:
             samples.append(Sample(topic.suffix, payload, message, time.time_ns()))
         return samples
 
-    def runtime_info(self, timeout_s: float = INFO_TIMEOUT_S) -> InfoMsg | None:
-        """The runtime's ``info`` reply, or None when no runtime answers in time."""
-        for reply in self.session.get(f"{self.prefix}/info", timeout=timeout_s):
-            if reply.ok is not None:
-                try:
-                    return decode_info(reply.ok.payload.to_bytes())
-                except MessageError as error:
-                    log.warning("dashboard: runtime info unreadable: %s", error)
-        return None
+    def runtime_info(self) -> InfoMsg | None:
+        """The runtime's ``info`` reply once one came; until then asked at most every INFO_RETRY_S
+        (a query waits up to INFO_TIMEOUT_S for an answer)."""
+        if self.info is None and time.monotonic() >= self._next_info:
+            self._next_info = time.monotonic() + INFO_RETRY_S
+            for reply in self.session.get(f"{self.prefix}/info", timeout=INFO_TIMEOUT_S):
+                if reply.ok is not None:
+                    try:
+                        self.info = decode_info(reply.ok.payload.to_bytes())
+                    except MessageError as error:
+                        log.warning("dashboard: runtime info unreadable: %s", error)
+        return self.info
 
     def close(self) -> None:
         self.subscriber.undeclare()

@@ -25,7 +25,6 @@ from edge_runtime.dashboards.foxglove_view import FoxgloveView, Mounting
 from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, StatusMsg
 
 POLL_S = 0.02
-INFO_RETRY_S = 5.0
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +39,6 @@ class Dashboard:
         self.crew = CrewState()
         self.server = None
         self.page = None
-        self.next_info = 0.0
         if section.foxglove_port:
             tls = {}
             if section.tls_cert:
@@ -64,8 +62,7 @@ class Dashboard:
 
     def step(self) -> int:
         """Forward every sample that arrived; the number forwarded."""
-        if self.view.mounting is None and time.monotonic() >= self.next_info:
-            self.next_info = time.monotonic() + INFO_RETRY_S
+        if self.view.mounting is None:
             info = self.feed.runtime_info()
             if info is not None:
                 self.view.mounting = Mounting.from_camera_section(info.config["camera"])

@@ -62,10 +62,15 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 
 def running_instances() -> list[str]:
-    """Instances with a camera ring in /dev/shm (the runtimes on this computer)."""
-    from edge_runtime.runtime.shm import SHM_DIR
+    """Instances with a camera ring in /dev/shm whose owner is alive (the runtimes on this computer)."""
+    from edge_runtime.runtime.shm import OWNED_INSTANCE, SHM_DIR, pid_alive
 
-    return sorted(p.name[len("usv-"):-len("-camera")] for p in SHM_DIR.glob("usv-*-camera"))
+    live = []
+    for ring in SHM_DIR.glob("usv-*-camera"):
+        owner = OWNED_INSTANCE.match(ring.name)
+        if owner is None or pid_alive(int(owner["pid"])):
+            live.append(ring.name[len("usv-"):-len("-camera")])
+    return sorted(live)
 
 
 def run_record(args: argparse.Namespace) -> int:

@@ -19,7 +19,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError, decode_detections, decode_grid
+from edge_runtime import topics
+from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError
 from edge_runtime.recording.reader import Recording
 
 SETTLE_S = 3.0  # after the recording ends, outputs still on their way
@@ -89,22 +90,21 @@ class Collected:
         self.grids: dict[int, GridMsg] = {}  # by capture mono time
         self.last = time.monotonic()
 
-    def on_detections(self, sample: Any) -> None:
+    def on_sample(self, sample: Any) -> None:
+        """Detections and grids, told apart by their topic, decoded by its decoder."""
+        topic = topics.topic_of(sample.key_expr)
+        if topic is None or topic.suffix not in ("detections", "drivable_grid"):
+            return
         try:
-            message = decode_detections(bytes(sample.payload))
+            message = topic.decode(bytes(sample.payload))
         except MessageError:
             return
         with self.lock:
-            self.detections.append(message)
-            self.last = time.monotonic()
-
-    def on_grid(self, sample: Any) -> None:
-        try:
-            message = decode_grid(bytes(sample.payload))
-        except MessageError:
-            return
-        with self.lock:
-            self.grids[message.stamp.mono_ns] = message
+            if isinstance(message, GridMsg):
+                self.grids[message.stamp.mono_ns] = message
+            else:
+                self.detections.append(message)
+                self.last = time.monotonic()
 
 
 def replay(path: Path, config_path: Path | None, model: Path | None, rate_hz: float, speed: float,
@@ -117,7 +117,6 @@ def replay(path: Path, config_path: Path | None, model: Path | None, rate_hz: fl
     from edge_runtime.runtime.health import read_health
     from edge_runtime.runtime.preflight import preflight
     from edge_runtime.runtime.supervisor import Supervisor, default_instance
-    from edge_runtime.topics import key
 
     recording, recorded = load(path)
     config = configured(config_path, model)
@@ -136,8 +135,7 @@ def replay(path: Path, config_path: Path | None, model: Path | None, rate_hz: fl
     supervisor = Supervisor(config, instance)
     collected = Collected()
     session = zenoh.open(zenoh_config("peer", (), config.zenoh.listen, False))
-    subscribers = [session.declare_subscriber(key(config.zenoh.prefix, "detections"), collected.on_detections),
-                   session.declare_subscriber(key(config.zenoh.prefix, "drivable_grid"), collected.on_grid)]
+    subscriber = session.declare_subscriber(f"{config.zenoh.prefix}/**", collected.on_sample)
     started = time.monotonic()
     deadline = started + recorded.span_s / (speed if rate_hz == 0 else 1.0) + EXTRA_S
     if rate_hz > 0:
@@ -152,8 +150,7 @@ def replay(path: Path, config_path: Path | None, model: Path | None, rate_hz: fl
                 break
             time.sleep(0.2)
     finally:
-        for subscriber in subscribers:
-            subscriber.undeclare()
+        subscriber.undeclare()
         session.close()
         supervisor.stop()
     return compare(recorded, collected, threshold, recording.truncated, time.monotonic() - started,

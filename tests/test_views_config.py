@@ -1,0 +1,43 @@
+"""[dashboard], [recorder] and the mcap driver in the configuration and the process table: off in
+the embedded default, on in the vessel example, never critical; mistakes name the field."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from edge_runtime.config import ConfigError, config_from_toml, load_config
+from edge_runtime.runtime.processes import enabled_processes
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "config" / "usv-edge.example.toml"
+
+
+def test_views_are_off_by_default_and_on_in_the_vessel_example_and_never_critical() -> None:
+    assert {"dashboard", "recorder"}.isdisjoint(s.name for s in enabled_processes(load_config(None)))
+    vessel = {s.name: s for s in enabled_processes(load_config(EXAMPLE))}
+    assert not vessel["dashboard"].critical and not vessel["recorder"].critical
+    assert load_config(EXAMPLE).recorder.out == "/var/lib/usv-edge/recordings"
+
+
+@pytest.mark.parametrize("text,message", [
+    ('[dashboard]\ntls_cert = "c.pem"', "t.toml: dashboard.tls_key: tls_cert and tls_key go together"),
+    ("[dashboard]\nweb_port = 70000", "t.toml: dashboard.web_port: expected an integer from 0 to 65535"),
+    ("[recorder]\ncamera_hz = -1", "t.toml: recorder.camera_hz: expected a number from 0 to 30"),
+    ("[recorder]\nbudget_mb = 0", "t.toml: recorder.budget_mb: expected a number >= 1"),
+    ('[camera]\ndriver = "mcap"\n[radar]\ndriver = "mcap"', "t.toml: camera.mcap.path: required by camera.driver"),
+    ('[camera]\ndriver = "mcap"', 't.toml: radar.driver: camera.driver = "mcap" delivers radar too'),
+])
+def test_mistakes_name_the_field(text: str, message: str) -> None:
+    with pytest.raises(ConfigError) as error:
+        config_from_toml(text, "t.toml")
+    assert str(error.value).startswith(message)
+
+
+def test_replay_of_a_missing_recording_says_which_path(tmp_path: Path) -> None:
+    result = subprocess.run([str(Path(sys.executable).parent / "usv-edge"), "replay", str(tmp_path / "nothing")],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert f"{tmp_path / 'nothing'}: no such file or folder" in result.stderr
