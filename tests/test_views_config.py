@@ -41,3 +41,33 @@ def test_replay_of_a_missing_recording_says_which_path(tmp_path: Path) -> None:
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert f"{tmp_path / 'nothing'}: no such file or folder" in result.stderr
+
+
+def test_the_recorder_process_reports_a_folder_it_cannot_write_as_degraded(tmp_path: Path) -> None:
+    """The real process under the supervisor: a recording it cannot keep is a reason, not a crash loop."""
+    from helpers import free_port, new_instance, wait_until
+
+    from edge_runtime.runtime.health import read_health
+    from edge_runtime.runtime.shm import unlink_instance
+    from edge_runtime.runtime.supervisor import Supervisor
+
+    (tmp_path / "a-file").write_text("not a folder")
+    out = tmp_path / "a-file" / "recordings"
+    config = config_from_toml(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[recorder]\nenabled = true\n'
+                              f'out = "{out}"\n', "t.toml")
+    instance = new_instance()
+    supervisor = Supervisor(config, instance, [s for s in enabled_processes(config) if s.name == "recorder"])
+    try:
+        supervisor.start()
+
+        def degraded() -> dict | None:
+            supervisor.poll()
+            record = read_health(instance, ["recorder"])["recorder"]
+            return record if record and record["state"] == "degraded" else None
+
+        record = wait_until(degraded, 90, "the recorder saying it cannot record")
+        assert record["reason"].startswith(f"cannot write in {out}")
+        assert supervisor.processes()["recorder"]["restarts"] == 0
+    finally:
+        supervisor.stop()
+        unlink_instance(instance)
