@@ -1,19 +1,21 @@
-"""Per-process health: each process publishes a small JSON dict into its ``health-<name>`` ring.
+"""Per-process health: each process publishes a ``HealthRecord`` (interfaces/health.py) into its
+``health-<name>`` ring.
 
 The supervisor reads them to find stuck processes (no beat for longer than the heartbeat
 timeout), the publisher turns them into the 1 Hz status message, the bridge and ``usv-edge run``
 read them too. A record is only refreshed by the process's own main loop (``beat``), never by a
 helper thread, so a stuck loop shows as a stale record.
 
-Record: ``{"name", "pid", "state": "starting|ok|degraded|failed", "reason", "alive_mono_ns",
-"counters": {...}, "rates_hz": {...}, "latency_ms": {stage: {"p50", "p99"}}, "cpu_percent",
-"rss_mb"}``, plus an ``"extra"`` dict a process may fill (the supervisor puts its process table
-there). ``read_health`` adds ``"age_s"`` (seconds since the last beat).
+Record: name, pid, state (starting|ok|degraded|failed), reason, alive_mono_ns, counters,
+rates_hz, latency_ms ({stage: {p50, p99}}), cpu_percent, rss_mb, and an ``extra`` table a process
+may fill (the supervisor puts its process table there). ``read_health`` decodes each strictly (a
+malformed record is refused with the field named, and logged) and adds ``age_s`` (seconds since
+the last beat); it hands the records on as plain tables.
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import logging
 import os
 import time
@@ -25,6 +27,8 @@ from typing import Any
 import numpy as np
 
 from edge_runtime.config import SupervisorConfig
+from edge_runtime.interfaces.health import HealthRecord, decode_health, encode_health
+from edge_runtime.interfaces.messages import MessageError
 from edge_runtime.runtime.shm import LatestRing, RingReader
 from edge_runtime.runtime.streams import HEALTH, HEALTH_SLOT_BYTES, health_ring
 from edge_runtime.runtime.logs import RateLimitedLog
@@ -38,6 +42,7 @@ CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
 
 log = logging.getLogger(__name__)
+_bad_records = RateLimitedLog(log)  # a process writing malformed records would say so at every read
 
 
 def proc_cpu_seconds(pid: int) -> float | None:
@@ -154,35 +159,39 @@ class HealthReporter:
             rates[rate] = round(_rate(events, now_ns), 2)
         return rates
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> HealthRecord:
         now_ns = time.monotonic_ns()
-        return {
-            "name": self.name,
-            "pid": os.getpid(),
-            "state": self.state,
-            "reason": self.reason,
-            "alive_mono_ns": now_ns,
-            "counters": dict(self.counters),
-            "rates_hz": self._rates(now_ns),
-            "latency_ms": {
+        return HealthRecord(
+            name=self.name,
+            pid=os.getpid(),
+            state=self.state,
+            reason=self.reason,
+            alive_mono_ns=now_ns,
+            counters=dict(self.counters),
+            rates_hz=self._rates(now_ns),
+            latency_ms={
                 stage: {"p50": round(float(np.percentile(values, 50)), 3),
                         "p99": round(float(np.percentile(values, 99)), 3)}
                 for stage, values in self._latency.items() if values
             },
-            "cpu_percent": round(self._cpu.percent() or 0.0, 1),
-            "rss_mb": round(proc_rss_mb(os.getpid()) or 0.0, 1),
-            "extra": self.extra,
-        }
+            cpu_percent=round(self._cpu.percent() or 0.0, 1),
+            rss_mb=round(proc_rss_mb(os.getpid()) or 0.0, 1),
+            extra=self.extra,
+        )
 
     def publish(self) -> None:
         record = self.snapshot()
-        payload = json.dumps(record, separators=(",", ":")).encode()
-        if len(payload) > HEALTH_SLOT_BYTES:  # an overgrown "extra" must not cost the heartbeat
-            record["extra"] = {"error": f"extra health data of {len(payload)} bytes left out"}
-            payload = json.dumps(record, separators=(",", ":")).encode()
+        try:
+            payload = encode_health(record)
+            problem = f"extra health data of {len(payload)} bytes left out" if len(payload) > HEALTH_SLOT_BYTES else ""
+        except MessageError as error:  # a NaN a process put in "extra"
+            payload, problem = b"", f"extra health data left out: {error}"
+        if problem:  # an overgrown or unencodable "extra" must not cost the heartbeat
+            record = dataclasses.replace(record, extra={"error": problem})
+            payload = encode_health(record)
         self._ring.write(payload, Stamp.now(self._seq))
         self._seq += 1
-        self._last_publish_ns = record["alive_mono_ns"]
+        self._last_publish_ns = record.alive_mono_ns
 
     def close(self) -> None:
         self._ring.close()
@@ -242,8 +251,7 @@ def with_process_table(records: dict[str, dict | None], processes: dict[str, dic
 
 def _decode(name: str, payload: bytes) -> dict | None:
     try:
-        health = json.loads(payload)
-    except ValueError as error:
-        log.warning("health record of %s is not JSON (%s); ignored", name, error)
+        return dataclasses.asdict(decode_health(payload))
+    except MessageError as error:
+        _bad_records.warning("health record of %s refused: %s", name, error, key=name)
         return None
-    return health if isinstance(health, dict) else None
