@@ -110,7 +110,7 @@ def test_help_teaches_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_status_line_reports_rates_and_health() -> None:
     config = config_from_toml('[camera]\nwidth = 96\nheight = 54\n[camera.sim]\ncamera_hz = 10.0\nradar_hz = 5.0\n'
-                              '[supervisor]\nheartbeat_timeout_s = 1.0\n')
+                              '[supervisor]\nheartbeat_timeout_s = 30.0\n')
     supervisor = Supervisor(config, f"test_{uuid.uuid4().hex[:10]}",
                             [ProcessSpec("sensors", "edge_runtime.drivers.process:main", True, lambda c: True)])
     supervisor.start()
@@ -129,8 +129,13 @@ def test_status_line_reports_rates_and_health() -> None:
         # no perception here, so nothing skipped by design; lost only if the busy machine stalled the sim
         assert re.search(r" \| skipped 0 lost \d+ \| restarts \d+$", line), line
         os.kill(supervisor.processes()["sensors"]["pid"], signal.SIGKILL)
-        # dead is failed at once, not after the heartbeat timeout
-        assert status_line(supervisor, 4).startswith("   4 s | failed (sensors: down (")
+        # failed as soon as the process is known dead, not after the heartbeat timeout (30 s away)
+        line = ""
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not line.startswith("   4 s | failed (sensors: down ("):
+            line = status_line(supervisor, 4)
+            time.sleep(0.02)
+        assert line.startswith("   4 s | failed (sensors: down ("), line
     finally:
         supervisor.stop()
 

@@ -153,7 +153,7 @@ class ReplaySource:
 
     def _bad(self, counter: str, error: FormatError) -> None:
         self.counters[counter] += 1
-        per_frame_log.warning("replay: skipped %s", error)
+        per_frame_log.warning("replay: skipped %s", error, key=counter)  # each kind of bad file its own window
 
     def _refill(self) -> bool:
         """Queue the next frame's events; False at the end of a recording that does not loop.
