@@ -256,6 +256,42 @@ def test_a_foxglove_client_decodes_every_advertised_channel(voyage: Voyage) -> N
     assert grid.column_count == 200 and len(grid.data) == 200 * 200 * grid.cell_stride
 
 
+def usv_edge(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([str(Path(sys.executable).parent / "usv-edge"), *args], text=True, **kwargs)
+
+
+def test_usv_edge_foxglove_serves_a_runtime_from_another_process(voyage: Voyage) -> None:
+    web = free_port()
+    connect = voyage.config.zenoh.listen[0]
+    shore = usv_edge("foxglove", "--connect", connect, "--prefix", voyage.config.zenoh.prefix, "--port", "0",
+                     "--web-port", str(web), "--duration", "60", stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        assert "crew page: http://127.0.0.1:" in shore.stdout.readline()
+
+        def detections() -> dict | None:
+            try:
+                return get_json(f"http://127.0.0.1:{web}/state.json")["detections"]
+            except OSError:
+                return None
+
+        shown = wait_until(detections, 60, "detections on the shore's crew page", step_s=0.5)
+        with voyage.lock:
+            assert shown["seq"] in voyage.seen
+    finally:
+        shore.terminate()
+        shore.wait(20)
+
+
+def test_usv_edge_record_keeps_a_running_runtime(voyage: Voyage, tmp_path: Path) -> None:
+    result = usv_edge("record", "--duration", "6", "--out", str(tmp_path), "--connect", voyage.config.zenoh.listen[0],
+                      "--instance", voyage.instance, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = result.communicate(timeout=120)
+    assert result.returncode == 0, err[-2000:]
+    assert re.match(r"recorded \d+ output messages, [1-9]\d* camera frames, [1-9]\d* radar frames", out), out
+    topics = {m.topic for m in Recording.at(tmp_path).messages(decode=False)}
+    assert {"/usv/detections", "/camera/image", "/radar/points"} <= topics
+
+
 @pytest.fixture(scope="module")
 def recording(voyage: Voyage) -> Path:
     """The voyage's recording, once the runtime has stopped (the files closed)."""

@@ -71,3 +71,38 @@ def test_the_recorder_process_reports_a_folder_it_cannot_write_as_degraded(tmp_p
     finally:
         supervisor.stop()
         unlink_instance(instance)
+
+
+def test_with_tls_options_the_foxglove_server_speaks_wss_only(tmp_path: Path) -> None:
+    """[dashboard] tls_cert / tls_key pass through to the server: a client trusting the CA gets the
+    server's hello over wss://, a plain ws:// client gets nothing."""
+    import asyncio
+    import json
+    import ssl
+
+    import websockets
+    from helpers import free_port
+    from test_zenoh_tls import make_certificates
+
+    from edge_runtime.config import DashboardConfig
+    from edge_runtime.dashboards.feed import RuntimeFeed
+    from edge_runtime.dashboards.process import Dashboard
+
+    certs = make_certificates(tmp_path)
+    port = free_port()
+    section = DashboardConfig(True, "127.0.0.1", port, str(certs / "vessel-cert.pem"), str(certs / "vessel-key.pem"),
+                              "127.0.0.1", 0)
+
+    async def hello(url: str, context: ssl.SSLContext | None) -> dict:
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], ssl=context, open_timeout=10) as socket:
+            return json.loads(await asyncio.wait_for(socket.recv(), 10))
+
+    with RuntimeFeed([f"tcp/127.0.0.1:{free_port()}"], "usv/nobody/perception") as feed:
+        dashboard = Dashboard(feed, section)
+        try:
+            trusting = ssl.create_default_context(cafile=str(certs / "ca.pem"))
+            assert asyncio.run(hello(f"wss://127.0.0.1:{port}", trusting))["op"] == "serverInfo"
+            with pytest.raises((OSError, websockets.exceptions.WebSocketException, asyncio.TimeoutError)):
+                asyncio.run(hello(f"ws://127.0.0.1:{port}", None))
+        finally:
+            dashboard.close()
