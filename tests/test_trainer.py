@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -330,11 +331,14 @@ def test_usv_train_train_writes_the_run_folder(tmp_path: Path, capsys: pytest.Ca
     assert usv_train(["synth", "--out", str(data), "--frames", "8", "--seed", "0", "--size", "128x72"]) == 0
     out = tmp_path / "run"
     arguments = ["train", "--config", "cpu-small", "--data", str(data), "--out", str(out),
-                 "--img-size", "64x64", "--batch", "2", "--max-iters", "2", "--no-progress"]
+                 "--img-size", "64x64", "--batch", "2", "--max-iters", "2"]
     result = subprocess.run([str(BIN / "usv-train"), *arguments], capture_output=True, text=True, timeout=600,
                             env=ONE_THREAD)
     assert result.returncode == 0, result.stderr
     assert "stopped by --max-iters after 2 steps" in result.stdout
+    bars = [state for state in re.split(r"[\r\n]", result.stderr) if state.startswith("epoch 1/")]
+    assert bars and re.search(r"run eta \d+:\d\d:\d\d", bars[-1]), result.stderr
+    assert not any(re.search(r"\d\d:\d\d<", bar) for bar in bars), bars  # one ETA, not tqdm's for the epoch too
     for name in ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "losses.png", "metrics.png", "config.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert (out / "losses.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -349,3 +353,12 @@ def test_usv_train_train_writes_the_run_folder(tmp_path: Path, capsys: pytest.Ca
     bad_size = [*arguments[:6], str(tmp_path / "other"), "--img-size", "64x60"]
     assert usv_train(bad_size) == 2
     assert "multiples of 32" in capsys.readouterr().err
+
+
+def test_usv_train_train_without_the_data_folder_exits_2_in_one_line(tmp_path: Path) -> None:
+    result = subprocess.run([str(BIN / "usv-train"), "train", "--config", "cpu-small", "--data", str(tmp_path / "none"),
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip() == f"usv-train train: error: --data {tmp_path / 'none'}: no such folder (expected a " \
+                                    "WaterScenes root holding image/, radar/, calib/ ...)"
+    assert not (tmp_path / "run").exists()

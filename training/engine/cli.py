@@ -47,6 +47,9 @@ the global batch, split over the processes:
 """
 
 EXAMPLES = """\
+exit status: 0 trained (or stopped by --max-iters), 1 training failed (a non-finite loss),
+2 unusable arguments, config, checkpoint or data.
+
 examples:
   usv-train train --config paper --data /data/WaterScenes --out runs/paper
   usv-train train --config cpu-small --data synth --out runs/smoke --max-iters 20
@@ -134,6 +137,13 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
 
 def run(args: argparse.Namespace) -> int:
     from edge_runtime.waterscenes.formats import FormatError
+    from edge_runtime.waterscenes.reader import WaterScenes
+
+    try:  # before torch loads: a wrong --data is said in a second, not after the import
+        WaterScenes(args.data)
+    except (FileNotFoundError, FormatError) as error:
+        print(f"usv-train train: error: --data {error}", file=sys.stderr)
+        return 2
     from training.engine.checkpoint import CheckpointError
     from training.engine.trainer import NonFiniteLossError, Trainer
 
@@ -147,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         result = trainer.fit()
     except (ConfigError, CheckpointError, FormatError, NonFiniteLossError, OSError, ValueError) as error:
         print(f"usv-train train: error: {error}", file=sys.stderr)
-        return 2 if isinstance(error, ConfigError) else 1
+        return 1 if isinstance(error, NonFiniteLossError) else 2
     if is_main:
         how = "stopped by --max-iters" if result.stopped_by_max_iters else "finished"
         print(f"{how} after {result.steps} steps ({result.epochs_completed} full epochs)")

@@ -59,6 +59,8 @@ RESUMABLE_CHANGES = {
     ("train", "progress"), ("train", "best_metric"), ("data", "workers"), ("data", "val_split"),
 }
 LOSS_TERMS = ("total", "box", "obj", "cls", "seg", "l1")
+# tqdm's bar without its own remaining time (that of the epoch, which disagreed with the run's ETA)
+EPOCH_BAR = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -420,7 +422,7 @@ class Trainer:
                 self.detection_loss.use_l1 = self.epoch >= train.epochs - self.config.loss.l1_last_epochs
                 epoch_started = time.perf_counter()
                 bar = tqdm(total=self.iters_per_epoch, initial=self.step_in_epoch, unit="step",
-                           desc=f"epoch {self.epoch + 1}/{train.epochs}",
+                           desc=f"epoch {self.epoch + 1}/{train.epochs}", bar_format=EPOCH_BAR,
                            disable=not (train.progress and self.context.is_main))
                 with bar:
                     for batch in self._epoch_batches():
@@ -448,6 +450,8 @@ class Trainer:
 
     @staticmethod
     def _postfix(result: dict[str, float], eta_seconds: float) -> str:
+        """The losses and the one ETA: the whole run's remaining steps at the run's mean time per step
+        so far (validation included), not tqdm's own for the epoch."""
         terms = " ".join(f"{name} {result[name]:.3f}" for name in LOSS_TERMS if name in result)
         hours, rest = divmod(int(eta_seconds), 3600)
         return f"{terms} | run eta {hours}:{rest // 60:02d}:{rest % 60:02d}"
