@@ -121,7 +121,9 @@ def test_a_replay_folder_that_disappears_backs_off_degraded_without_a_log_flood(
         records = watch_sensors(supervisor, lambda r: r[-1]["counters"].get("reconnects", 0) >= 3, 20,
                                 "three reopen attempts")
         log = capfd.readouterr().err
-        assert any("the folder disappeared while it played" in r["reason"] for r in records), records[-1]["reason"]
+        # (while rmtree is still at work the folder is there but none of its frames is readable)
+        lost = ("the folder disappeared while it played", "frames is readable")
+        assert any(why in r["reason"] for r in records for why in lost), [r["reason"] for r in records]
         assert "no such folder" in records[-1]["reason"]  # then each reopen says why it failed
         assert {r["state"] for r in records[1:]} == {"degraded"}, [(r["state"], r["reason"]) for r in records]
         assert supervisor.processes()["sensors"]["restarts"] == 0  # it backed off instead of getting stuck
