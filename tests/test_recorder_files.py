@@ -46,9 +46,13 @@ def numbers(folder: Path) -> list[int]:
 
 
 def test_files_rotate_at_their_size_and_the_oldest_go_first_to_keep_the_budget(tmp_path: Path) -> None:
+    keep = tmp_path / "someone-else.mcap"
+    keep.write_bytes(b"not ours: the budget never removes it")
     _, channel, files = rotating(tmp_path, file_mb=0.25, budget_mb=0.8)
     log_numbered(channel, files, 120)  # about 2 MB compressed through files of 0.25 MB
     files.close()
+    assert keep.exists()
+    keep.unlink()
     kept = recording_files(tmp_path)
     assert files.files_opened >= 5 and files.files_removed == files.files_opened - len(kept)
     assert sum(p.stat().st_size for p in kept) <= 0.8 * 1024 * 1024 + 2 * PAYLOAD_BYTES

@@ -75,9 +75,9 @@ class CountingFile(io.RawIOBase):
         super().close()
 
 
-def recording_files(folder: Path) -> list[Path]:
-    """The recording's files, oldest first (names start with their UTC start time)."""
-    return sorted(folder.glob("*.mcap"))
+def recording_files(folder: Path, name: str = "*") -> list[Path]:
+    """The files a recorder named ``name`` wrote in ``folder``, oldest first (``<name>-<UTC start>-<n>``)."""
+    return sorted(folder.glob(f"{name}-*.mcap"))
 
 
 class RotatingMcap:
@@ -120,6 +120,7 @@ class RotatingMcap:
                 self._fail(f"disk full: {free / MB:.0f} MB free in {self.folder}, below [recorder] min_free_mb = "
                            f"{self.min_free_bytes / MB:g}; not recording until there is room")
                 return
+            self.trim(self.budget_bytes - self.file_bytes)  # room for the file about to grow
             stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
             path = self.folder / f"{self.name}-{stamp}-{self.files_opened:04d}.mcap"
             self._file = CountingFile(path)
@@ -160,16 +161,15 @@ class RotatingMcap:
             return
         if self._file.written >= self.file_bytes or now - self._opened_at >= self.file_s:
             self.close()
-            self._retry_at = 0.0
-        self.trim()
+            self._retry_at = 0.0  # the next file opens at once, making room for itself first
 
-    def trim(self) -> None:
-        """Remove the oldest closed files until all together fit the budget."""
-        files = recording_files(self.folder)
+    def trim(self, allowed_bytes: int) -> None:
+        """Remove the oldest files until all together take at most ``allowed_bytes``."""
+        files = recording_files(self.folder, self.name)  # never another recorder's or anyone's other files
         sizes = {path: path.stat().st_size for path in files if path.exists()}
         total = sum(sizes.values())
         for path in files:
-            if total <= self.budget_bytes or path == self.current:
+            if total <= allowed_bytes:
                 break
             path.unlink(missing_ok=True)
             total -= sizes.get(path, 0)
