@@ -21,7 +21,7 @@ from edge_runtime.waterscenes.schema import DETECTION_CLASSES, SEMANTIC_CLASSES
 from training import cli as train_cli
 from training.data.normalize import normalize_images
 from training.decode import decode_outputs
-from training.engine.checkpoint import load_for_inference, save_checkpoint
+from training.engine.checkpoint import Checkpoint, load_for_inference, save_checkpoint
 from training.engine.config import ExperimentConfig
 from training.export.export import ExportError, build_metadata, export_untrained, export_verified, untrained_network
 from training.model.deform import ModulatedDeformConv2d
@@ -145,11 +145,9 @@ def test_checkpoint_metadata_records_metrics_and_origin(tmp_path: Path) -> None:
     network, _ = untrained_network(MODEL, SIZE, SEED)
     config = ExperimentConfig().replace("data", input_size=list(SIZE), revp=RevpConfig(splat_radius=1).to_dict())
     checkpoint = tmp_path / "best.pt"
-    save_checkpoint(checkpoint, {
-        "model": network.state_dict(), "ema": None, "optimizer": {}, "scheduler": {}, "scaler": {}, "weighting": {},
-        "rng": {}, "epoch": 7, "step": 70, "metrics": {"map50_95": 0.25, "drivable_miou": math.nan},
-        "best_metric": 0.25, "config": config.to_dict(),
-    })
+    trained = Checkpoint.of_weights(network.state_dict(), config, epoch=7, step=70)
+    trained.metrics, trained.best_metric = {"map50_95": 0.25, "drivable_miou": math.nan}, 0.25
+    save_checkpoint(checkpoint, trained)
     _, info = load_for_inference(checkpoint)
     metadata = build_metadata(info, {"checkpoint": checkpoint.name}, data_seed=3)
     assert metadata.model_version == "epoch7-step70"
