@@ -279,6 +279,7 @@ class MavlinkConfig:
     stale_ms: Annotated[int, between(1, 5000, "an integer")]
     signing_key_file: PathText
     obstacle_3d: bool
+    sim_autopilot: bool  # a simulated autopilot on the loopback (the embedded default's demo); never on a vessel
 
 
 @dataclass(frozen=True)
@@ -361,6 +362,7 @@ def config_from_toml(text: str, origin: str = "<string>", base_dir: Path | None 
     values = _parse(text, origin)
     builder = _Builder(origin, base_dir)
     merged = builder.merge(defaults, values, RuntimeConfig, "")
+    _sim_autopilot_stays_with_its_link(merged)
     config = builder.build(RuntimeConfig, merged, "")
     config = dataclasses.replace(config, origin=origin)
     _check_combinations(config, origin)
@@ -368,6 +370,15 @@ def config_from_toml(text: str, origin: str = "<string>", base_dir: Path | None 
         config = dataclasses.replace(
             config, zenoh=dataclasses.replace(config.zenoh, prefix=f"usv/{config.vessel.name}/perception"))
     return config
+
+
+def _sim_autopilot_stays_with_its_link(merged: dict[str, Any]) -> None:
+    """The embedded default's simulated autopilot belongs to the embedded default's link: a file
+    that sets ``mavlink.url`` (a real autopilot, SITL) gets none unless it says
+    ``sim_autopilot = true`` itself (values a file set are ``(value, True)`` pairs here)."""
+    mavlink = merged["mavlink"]
+    if isinstance(mavlink.get("url"), tuple) and not isinstance(mavlink.get("sim_autopilot"), tuple):
+        mavlink["sim_autopilot"] = False
 
 
 def build_typed(cls: type, tables: dict[str, Any], origin: str) -> Any:
@@ -546,6 +557,18 @@ def _convert(kind: Any, value: Any) -> Any:
     raise TypeError(f"no TOML conversion for {kind}")  # a field type this module does not handle
 
 
+def loopback_udp(url: str) -> bool:
+    """A ``[mavlink] url`` of UDP on this computer only (127.0.0.0/8 or localhost)."""
+    scheme, _, address = url.strip().partition(":")
+    host = address.rpartition(":")[0]
+    if scheme not in ("udpout", "udpin") or not host:
+        return False
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _check_combinations(config: RuntimeConfig, origin: str) -> None:
     """Rules that span fields: each error names the field to change."""
     camera, radar = config.camera.driver, config.radar.driver
@@ -574,6 +597,10 @@ def _check_combinations(config: RuntimeConfig, origin: str) -> None:
             parse_condition_names(config.camera.sim.conditions)
         except ValueError as error:
             fail("camera.sim.conditions", str(error))
+    if config.mavlink.sim_autopilot and not loopback_udp(config.mavlink.url):
+        fail("mavlink.sim_autopilot", f"true plays the autopilot on this computer and needs a loopback UDP "
+             f'mavlink.url ("udpout:127.0.0.1:PORT" or "udpin:127.0.0.1:PORT"), got "{config.mavlink.url}"; '
+             "set sim_autopilot = false to talk to a real autopilot")
     supervisor = config.supervisor
     if supervisor.max_backoff_s < supervisor.restart_backoff_s:
         fail("supervisor.max_backoff_s", f"must be >= supervisor.restart_backoff_s ({supervisor.restart_backoff_s:g})"

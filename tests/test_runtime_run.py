@@ -6,8 +6,10 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -36,6 +38,8 @@ def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
     ('[perception]\nthreads = "two"\n', 'perception.threads: expected an integer from 1 to 64, got "two"'),
     ("[mavlink]\nyaw_deg = nan\n", "mavlink.yaw_deg: expected a number from -360 to 360 (finite"),
     ("[zenoh]\nlisten = ['tcp/127.0.0.1:99999']\n", "zenoh.listen: expected a list of zenoh endpoints"),
+    ('[mavlink]\nurl = "udpout:192.168.2.1:14550"\nsim_autopilot = true\n',
+     "mavlink.sim_autopilot: true plays the autopilot on this computer and needs a loopback UDP mavlink.url"),
 ])
 def test_bad_config_stops_start_up_naming_file_and_field(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                          text: str, message: str) -> None:
@@ -147,37 +151,60 @@ def test_usv_edge_run_is_the_console_script() -> None:
 
 
 def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Path) -> None:
-    """What `make run` runs, with only the zenoh port moved off 7447: the live synthetic world through
-    the bundled model, detections on zenoh, a status line every second, a clean stop."""
+    """What `make run` runs, with only the zenoh and MAVLink ports moved off 7447 and 14550: the live
+    synthetic world through the bundled model, the bridge talking to the simulated autopilot,
+    detections on zenoh placed by its pose, a status line every second reaching "ok", a clean stop."""
     port = free_port()
-    config = tmp_path / "port.toml"
-    config.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n')
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        mavlink_port = probe.getsockname()[1]
+    config = tmp_path / "ports.toml"
+    config.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+                      f'[mavlink]\nurl = "udpout:127.0.0.1:{mavlink_port}"\nsim_autopilot = true\n')
     process = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--config", str(config),
-                                "--duration", "45"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True).start()  # status lines as they come
     seen = 0
-    models: list[dict[str, str]] = []
+    placed: list[float] = []  # latitudes of detections the simulated autopilot's pose placed
+    statuses_seen: list = []
+    ok_line = re.compile(r"^ +\d+ s \| ok \| camera \d")
     try:
         with subscriber_session(port) as session:
             samples = session.declare_subscriber("usv/usv/perception/detections")
-            statuses = session.declare_subscriber("usv/usv/status")
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and process.poll() is None and (seen < 5 or not any(models)):
+            statuses = session.declare_subscriber("usv/usv/perception/status")
+            deadline = time.monotonic() + 100  # about 20 s on an idle two-core machine, 40 on a loaded one
+            while time.monotonic() < deadline and process.poll() is None and not (
+                    seen >= 5 and placed and any(ok_line.match(line) for line in list(lines))
+                    and any(status.model for status in statuses_seen)):
                 while (status := statuses.try_recv()) is not None:
-                    models += [decode_status(status.payload.to_bytes()).model]
+                    statuses_seen.append(decode_status(status.payload.to_bytes()))
                 sample = samples.try_recv()
                 if sample is None:
                     time.sleep(0.05)
                     continue
-                seen += bool(decode_detections(sample.payload.to_bytes()).detections)
-        out, err = process.communicate(timeout=60)
+                message = decode_detections(sample.payload.to_bytes())
+                seen += bool(message.detections)
+                placed += [d.lat for d in message.detections if d.lat is not None and message.vessel_pose is not None]
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()
             process.communicate()
+    out = "".join(lines)
     assert process.returncode == 0, err[-2000:]
     assert seen >= 5, f"only {seen} detections messages held a detection; stderr:\n{err[-2000:]}"
     # precision = "auto": the file chosen for this CPU, and why, in the status
     expected = choose_precision("auto", config_module.BUNDLED_MODEL).describe()
+    models = [status.model for status in statuses_seen if status.model]
     assert models and models[-1] == expected, (models[-1:], expected)
-    # ok, or degraded with the reason on a slow machine (the autopilot feed ages past 300 ms)
-    assert re.search(r"^ +\d+ s \| (ok|degraded \([^)]*\)) \| camera \d", out, re.MULTILINE), out[-2000:]
+    # the whole MAVLink path: the simulated autopilot heard, named so, its pose on the detections
+    assert placed and all(abs(lat - 52.37) < 0.01 for lat in placed), placed[:5]
+    components = statuses_seen[-1].components
+    assert components["sim_autopilot"].state == "ok" and "simulated autopilot" in components["sim_autopilot"].reason
+    # overall health ok once perception keeps up (degraded before, with its reason in brackets), and
+    # from then on the autopilot is never what is missing
+    first_ok = next((i for i, line in enumerate(lines) if ok_line.match(line)), None)
+    assert first_ok is not None, out[-2000:]
+    assert not [line for line in lines[first_ok:] if "(simulated) not heard" in line or "sim_autopilot:" in line]

@@ -91,7 +91,7 @@ def pid_alive(pid: int) -> bool:
 
 def test_process_table_follows_the_config() -> None:
     default = [s.name for s in enabled_processes(config_from_toml(""))]
-    assert default == ["sensors", "perception", "publisher", "mavlink"]
+    assert default == ["sensors", "perception", "publisher", "mavlink", "sim_autopilot"]
     real = config_from_toml('[camera]\ndriver = "opencv"\n[radar]\ndriver = "ars548"\n[mavlink]\nenabled = false\n')
     assert [s.name for s in enabled_processes(real)] == ["camera", "radar", "perception", "publisher"]
     assert next(s for s in PROCESSES if s.name == "mavlink").entry == "edge_runtime.mavlink.bridge:main"

@@ -44,9 +44,9 @@ class AutopilotTracker:
     """Feed it every message (``handle``); it keeps the pose ring and says what to report."""
 
     def __init__(self, system: int, component: int, instance: str, health: HealthReporter,
-                 send: Callable[[Callable], None]) -> None:
+                 send: Callable[[Callable], None], simulated: bool = False) -> None:
         self.expected = (system, component)
-        self.name = f"system {system} component {component}"
+        self.name = f"system {system} component {component}" + (" (simulated)" if simulated else "")
         self.health = health
         self._send = send
         self.heard = False  # its HEARTBEAT arrived since the link opened

@@ -50,6 +50,7 @@ class BridgeSettings:
     stale_ms: float
     signing_key: bytes | None
     obstacle_3d: bool
+    simulated: bool  # [mavlink] sim_autopilot: the autopilot heard is the simulated one, and is named so
 
 
 def settings_from_config(config: RuntimeConfig) -> BridgeSettings:
@@ -69,7 +70,7 @@ def settings_from_config(config: RuntimeConfig) -> BridgeSettings:
         raise ValueError(f"{config.origin}: {error}") from None
     return BridgeSettings(link, section.source_system, section.source_component,
                           (section.autopilot_system, section.autopilot_component), section.rate_hz, layout,
-                          float(section.stale_ms), key, section.obstacle_3d)
+                          float(section.stale_ms), key, section.obstacle_3d, section.sim_autopilot)
 
 
 class Bridge:
@@ -80,7 +81,7 @@ class Bridge:
         self.health = health
         self.link = Link(settings.link, settings.source_system, settings.source_component, settings.signing_key,
                          health)
-        self.autopilot = AutopilotTracker(*settings.autopilot, instance, health, self.link.send)
+        self.autopilot = AutopilotTracker(*settings.autopilot, instance, health, self.link.send, settings.simulated)
         self.feed = ObstacleFeed(instance, settings.layout, settings.rate_hz, settings.stale_ms,
                                  settings.obstacle_3d, health, self.link.send)
         self._rejected_at = -1.0  # when a packet last failed the signature check

@@ -51,6 +51,9 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("perception", "edge_runtime.perception.process:main", True, lambda c: True),
     ProcessSpec("publisher", "edge_runtime.outputs.publisher:main", True, lambda c: True),
     ProcessSpec("mavlink", "edge_runtime.mavlink.bridge:main", False, lambda c: c.mavlink.enabled),
+    # the embedded default's stand-in autopilot on the loopback (config refuses it on any other address)
+    ProcessSpec("sim_autopilot", "edge_runtime.mavlink.sim_autopilot:main", False,
+                lambda c: c.mavlink.enabled and c.mavlink.sim_autopilot),
     # views and records of what the others publish: they only subscribe, perception never waits for them
     ProcessSpec("dashboard", "edge_runtime.dashboards.process:main", False, lambda c: c.dashboard.enabled),
     ProcessSpec("recorder", "edge_runtime.recording.recorder:main", False, lambda c: c.recorder.enabled),
