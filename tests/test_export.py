@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -176,3 +177,23 @@ def test_exported_graph_stores_each_constant_once_without_debug_records(exported
     known = {t.name for t in proto.graph.initializer} | {i.name for i in proto.graph.input}
     known |= {out for node in proto.graph.node for out in node.output}
     assert all(name in known for node in proto.graph.node for name in node.input if name)
+
+
+def test_export_says_each_phase_as_it_starts_and_no_harmless_warning(exported: Path) -> None:
+    """It was silent for minutes but for a torch FutureWarning, and looked hung."""
+    said = exported.with_suffix(".stderr").read_text()
+    phases = ["loading torch and an untrained asy-vrnet-nano", "tracing asy-vrnet-nano at 64x64 HxW into ONNX",
+              "traced in ", "writing ", "verifying on 3 frame(s) of the synthetic world", "verify: 100%"]
+    places = [said.find(phase) for phase in phases]
+    assert -1 not in places and places == sorted(places), said
+    assert "Warning" not in said, said
+
+
+def test_only_the_known_harmless_export_warnings_are_silenced() -> None:
+    from training.export.export import quiet_exporter
+
+    with pytest.warns(FutureWarning, match="something else") as caught, quiet_exporter():
+        warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated, use `isinstance(treespec, TreeSpec)`",
+                      FutureWarning)
+        warnings.warn("something else is deprecated", FutureWarning)
+    assert [str(w.message) for w in caught] == ["something else is deprecated"]

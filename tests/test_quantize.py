@@ -4,6 +4,8 @@ rejects a deliberately broken model with a non-zero exit."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +56,7 @@ def test_quantize_writes_an_accepted_qdq_int8_model(exported: Path, dataset: Pat
     printed = capsys.readouterr().out
     assert status == 0, printed
     assert "accuracy gate on split 'val'" in printed and "PASSED" in printed
+    assert f"  candidate {out}\n" in printed and "rejected" not in printed and "ungated" not in printed
     graph = onnx.load(str(out)).graph
     ops = {node.op_type for node in graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
@@ -74,11 +77,15 @@ def test_quantize_writes_an_accepted_qdq_int8_model(exported: Path, dataset: Pat
     assert not (tmp_path / "model.int8.rejected.onnx").exists()
 
 
-def test_too_few_calibration_frames_are_refused(exported: Path, dataset: Path, tmp_path: Path,
-                                                capsys: pytest.CaptureFixture[str]) -> None:
+def test_too_few_calibration_frames_are_refused_naming_the_option(exported: Path, dataset: Path,
+                                                                  tmp_path: Path) -> None:
     out = tmp_path / "model.int8.onnx"
-    assert train_cli.main(["quantize", "--model", str(exported), "--calib", str(dataset), "--out", str(out)]) == 2
-    assert "has 12 frames; calibration needs at least 100" in capsys.readouterr().err
+    result = subprocess.run([str(Path(sys.executable).parent / "usv-train"), "quantize", "--model", str(exported),
+                             "--calib", str(dataset), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr
+    error = result.stderr.strip()
+    assert error.count("\n") == 0, error  # one line
+    assert "has 12 frames; calibration needs at least 100" in error and "lower --min-calib-frames" in error
     assert not out.exists()
 
 

@@ -85,6 +85,9 @@ frames, REVP constants, the checkpoint's validation metrics and its origin
 (checkpoint file and sha256, config, seeds, git commit). The runtime reads
 everything it needs from there.
 
+Each phase is named on stderr as it starts (tracing takes a minute or
+several on a CPU and shows no progress; verifying shows a bar).
+
 Verification: onnxruntime and PyTorch run the same frames (--verify-frames
 of --data's --split, else synthetic frames), preprocessed by the runtime's own
 code; the maximum differences are printed. The file reaches --out only if
@@ -127,6 +130,8 @@ examples:
                              "needs onnxruntime >= 1.25 (default), or GridSample, plain ops for older onnxruntime "
                              "builds and TensorRT")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no phase lines or progress bar on stderr (the result on stdout stays the same)")
     parser.set_defaults(handler=run_export)
 
 
@@ -235,11 +240,15 @@ def fail(command: str, error: BaseException) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
+    if not args.no_progress:
+        what = args.weights if args.weights is not None else f"an untrained {args.untrained}"
+        print(f"loading torch and {what}", file=sys.stderr, flush=True)
     from edge_runtime.model_metadata import KEY_PREFIX
-    from training.export.export import VerificationError, export_checkpoint, export_untrained
+    from training.export.export import VerificationError, export_checkpoint, export_untrained, say_on_stderr, silent
 
     verify_options = {"data": args.data, "split": args.split, "verify_frames": args.verify_frames,
-                      "deform_op": args.deform_op}
+                      "deform_op": args.deform_op, "say": silent if args.no_progress else say_on_stderr,
+                      "progress": not args.no_progress}
     try:
         if args.weights is not None:
             result = export_checkpoint(args.weights, args.out, input_size=args.size, model_version=args.model_version,
@@ -271,7 +280,8 @@ def run_quantize(args: argparse.Namespace) -> int:
     from training.export.gate import GateThresholds, run_gate
     from training.export.quantize import quantize_model
 
-    staging = args.out.with_name(args.out.stem + ".rejected" + args.out.suffix)
+    staging = args.out.with_name(args.out.stem + ".ungated" + args.out.suffix)  # until the gate has spoken
+    rejected = args.out.with_name(args.out.stem + ".rejected" + args.out.suffix)
     val = args.val or args.calib
     try:
         if val.resolve() == args.calib.resolve() and args.val_split == args.calib_split:
@@ -295,12 +305,13 @@ def run_quantize(args: argparse.Namespace) -> int:
         ))
     except usage_errors() as error:
         return fail("quantize", error)
-    print(gate.table())
+    final = args.out if gate.passed else rejected
+    os.replace(staging, final)
+    print(dataclasses.replace(gate, candidate=dataclasses.replace(gate.candidate, model=final)).table())
     if not gate.passed:
-        print(f"usv-train quantize: the INT8 model is rejected; it is kept at {staging} for inspection "
+        print(f"usv-train quantize: the INT8 model is rejected; it is kept at {rejected} for inspection "
               f"(try --method percentile, --keep-fp32 on sensitive nodes, or more --calib-frames)", file=sys.stderr)
         return EXIT_FAILED_CHECK
-    os.replace(staging, args.out)
     print(f"wrote {args.out}")
     return 0
 

@@ -15,7 +15,10 @@ import logging
 import math
 import os
 import subprocess
-from collections.abc import Iterator, Sequence
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +27,7 @@ import numpy as np
 import onnx
 import torch
 from torch import Tensor, nn
+from tqdm import tqdm
 
 import edge_runtime
 from edge_runtime.inference import OnnxModel, prepare_inputs
@@ -43,6 +47,19 @@ BOX_TOLERANCE_PX = 1e-2
 SCORE_TOLERANCE = 1e-4
 SEG_AGREEMENT_MIN = 0.999  # argmax may flip on exact ties of two logits, nowhere else
 SYNTHETIC_FRAME_SIZE = (640, 360)
+# Warnings the exporter gives on every export that say nothing about this model: torch's own pytree
+# code using a class torch deprecated (fixed inside torch, nothing to do here).
+HARMLESS_EXPORT_WARNINGS = ((FutureWarning, r"`isinstance\(treespec, LeafSpec\)` is deprecated"),)
+
+Say = Callable[[str], None]  # where the export tells which phase it starts (the CLI: a line on stderr)
+
+
+def silent(_: str) -> None:
+    """The ``say`` of library callers and tests: no phase lines."""
+
+
+def say_on_stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 class ExportError(RuntimeError):
@@ -219,19 +236,25 @@ def write_metadata(path: Path, metadata: ModelMetadata) -> None:
 
 @contextlib.contextmanager
 def quiet_exporter() -> Iterator[None]:
-    """The dynamo exporter warns that torchvision's ops are not registered: irrelevant here, and noisy."""
+    """The dynamo exporter warns that torchvision's ops are not registered, and torch's pytree code
+    gives ``HARMLESS_EXPORT_WARNINGS``: irrelevant here, and noisy. Only those are silenced."""
     logger = logging.getLogger("torch.onnx._internal.exporter._registration")
     level = logger.level
     logger.setLevel(logging.ERROR)
     try:
-        yield
+        with warnings.catch_warnings():
+            for category, message in HARMLESS_EXPORT_WARNINGS:
+                warnings.filterwarnings("ignore", message=message, category=category)
+            yield
     finally:
         logger.setLevel(level)
 
 
-def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_op: str = ONNX_DEFORM_OPS[0]) -> Path:
+def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_op: str = ONNX_DEFORM_OPS[0],
+                 say: Say = silent) -> Path:
     """Write the deployable graph of ``network`` (eval mode, CPU) at ``metadata.input_size`` to ``out``,
-    its deformable convolutions as ``deform_op`` (training.model.deform.ONNX_DEFORM_OPS)."""
+    its deformable convolutions as ``deform_op`` (training.model.deform.ONNX_DEFORM_OPS); ``say``
+    hears each phase as it starts (tracing takes minutes on a small CPU, and shows no progress)."""
     check_size(metadata.input_size)
     if deform_op not in ONNX_DEFORM_OPS:
         raise ExportError(f"deform op {deform_op!r}: choose one of {', '.join(ONNX_DEFORM_OPS)}")
@@ -239,6 +262,9 @@ def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_
     graph = DeployableGraph(network.eval().cpu()).eval()
     example = (torch.full((1, height, width, 3), 114, dtype=torch.uint8), torch.zeros(1, 4, height, width))
     out.parent.mkdir(parents=True, exist_ok=True)
+    say(f"tracing {metadata.model_name} at {height}x{width} HxW into ONNX (torch.onnx dynamo exporter; "
+        "a minute or several on a CPU, without progress to show)")
+    started = time.monotonic()
     with onnx_op_of(network, deform_op), quiet_exporter(), torch.no_grad():
         program = torch.onnx.export(
             graph, example, dynamo=True, external_data=False, verbose=False,
@@ -246,6 +272,7 @@ def export_model(network: nn.Module, out: Path, metadata: ModelMetadata, deform_
         )
     if program is None:
         raise ExportError("torch.onnx.export returned no program; torch >= 2.6 with the dynamo exporter is needed")
+    say(f"traced in {time.monotonic() - started:.0f} s; writing {out} (constants stored once, metadata)")
     program.save(str(out), external_data=False)
     write_metadata(out, metadata)
     return out
@@ -281,14 +308,14 @@ def reference_outputs(network: nn.Module, image_bgr: np.ndarray, revp: np.ndarra
             decoded.cls_logits[0].sigmoid().numpy(), output.segmentation[0].argmax(dim=0).numpy())
 
 
-def verify(network: nn.Module, model: OnnxModel, samples: Sequence[Sample]) -> Verification:
-    """Run both on every sample, preprocessed by the runtime's own code."""
+def verify(network: nn.Module, model: OnnxModel, samples: Sequence[Sample], progress: bool = False) -> Verification:
+    """Run both on every sample, preprocessed by the runtime's own code (a bar on stderr with ``progress``)."""
     if not samples:
         raise ExportError("verification needs at least one frame")
     network.eval()
     boxes_diffs, score_diffs = [], []  # np.max, unlike max(), lets a NaN through to fail the check
     agree = pixels = 0
-    for sample in samples:
+    for sample in tqdm(samples, desc="verify", unit="frame", disable=not progress, file=sys.stderr):
         image, revp = prepare_inputs(sample, model.metadata)
         got = model.run(image, revp)
         boxes, obj, cls, seg = reference_outputs(network, image, revp)
@@ -330,17 +357,20 @@ def unverified_path(out: Path) -> Path:
 
 def export_verified(
     network: nn.Module, metadata: ModelMetadata, out: Path, *, data: Path | None = None, split: str = "val",
-    verify_frames: int = 3, deform_op: str = ONNX_DEFORM_OPS[0],
+    verify_frames: int = 3, deform_op: str = ONNX_DEFORM_OPS[0], say: Say = silent, progress: bool = False,
 ) -> ExportResult:
-    """Export and check the file against PyTorch on ``verify_frames`` frames of ``data`` (else synthetic).
+    """Export and check the file against PyTorch on ``verify_frames`` frames of ``data`` (else synthetic),
+    telling ``say`` each phase as it starts, with a bar over the frames when ``progress``.
 
     The graph reaches ``out`` only once it matches; a mismatching one is left at
     ``NAME.unverified.onnx`` for inspection and ExportError says by how much it differs.
     """
     staging = unverified_path(out)
-    export_model(network, staging, metadata, deform_op)
+    export_model(network, staging, metadata, deform_op, say)
+    where = f"{data} split {split}" if data is not None else "the synthetic world"
+    say(f"verifying on {verify_frames} frame(s) of {where}: onnxruntime against PyTorch")
     samples = verification_samples(data, verify_frames, metadata.radar_frames, split=split)
-    verification = verify(network, OnnxModel(staging), samples)
+    verification = verify(network, OnnxModel(staging), samples, progress)
     if not verification.passed:
         raise VerificationError(f"{staging}: {verification.summary()}: the export does not reproduce PyTorch; "
                           f"do not deploy it (report the model and torch/onnxruntime versions)")

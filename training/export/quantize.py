@@ -111,10 +111,12 @@ def calibration_indices(available: int, wanted: int, minimum: int, seed: int, wh
     if available < minimum:
         raise QuantizeError(
             f"{where} has {available} frames; calibration needs at least {minimum} representative training "
-            f"frames (fewer calibrate the activation ranges on too little data): add frames or pass another split"
+            f"frames (fewer calibrate the activation ranges on too little data): add frames, pass another "
+            f"--calib-split, or lower --min-calib-frames (for smoke tests only)"
         )
     if wanted < minimum:
-        raise QuantizeError(f"--calib-frames {wanted} is below the minimum of {minimum}")
+        raise QuantizeError(f"--calib-frames {wanted} is below --min-calib-frames {minimum}: raise --calib-frames "
+                            "or lower --min-calib-frames (for smoke tests only)")
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(available, size=min(wanted, available), replace=False))
 
