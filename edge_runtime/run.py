@@ -33,7 +33,9 @@ passed through shared memory, crashed processes restarted with back-off.
 Without --config the embedded default runs: the live synthetic world (camera
 30 Hz, radar 15 Hz), the bundled model, zenoh in peer mode listening on
 tcp/127.0.0.1:7447 (no multicast), MAVLink OBSTACLE_DISTANCE to
-udpout:127.0.0.1:14550. A file given with --config states only what differs
+udpout:127.0.0.1:14550, where a simulated autopilot answers ([mavlink]
+sim_autopilot; a file that sets mavlink.url has none unless it asks for it).
+A file given with --config states only what differs
 (deploy/config/usv-edge.example.toml documents every key).
 
 Before anything starts, the configuration, the model (loads, metadata
