@@ -151,7 +151,7 @@ def test_usv_edge_run_is_the_console_script() -> None:
 
 
 def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Path) -> None:
-    """What `make run` runs, with only the zenoh and MAVLink ports moved off 7447 and 14550: the live
+    """What `make run` runs, with the zenoh and MAVLink ports moved off 7447 and 14550: the live
     synthetic world through the bundled model, the bridge talking to the simulated autopilot,
     detections on zenoh placed by its pose, a status line every second reaching "ok", a clean stop."""
     port = free_port()
@@ -159,8 +159,10 @@ def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Pa
         probe.bind(("127.0.0.1", 0))
         mavlink_port = probe.getsockname()[1]
     config = tmp_path / "ports.toml"
+    # stale_ms: on a loaded machine perception's p99 crosses the 450 ms bound and the feed is honestly
+    # stale for a while (the bound itself: tests/test_mavlink_bridge.py); here the path must reach ok
     config.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
-                      f'[mavlink]\nurl = "udpout:127.0.0.1:{mavlink_port}"\nsim_autopilot = true\n')
+                      f'[mavlink]\nurl = "udpout:127.0.0.1:{mavlink_port}"\nsim_autopilot = true\nstale_ms = 2000\n')
     process = subprocess.Popen([sys.executable, "-m", "edge_runtime.cli", "run", "--config", str(config),
                                 "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
