@@ -51,8 +51,9 @@ class Inputs:
 
 
 def replay_config() -> RuntimeConfig:
-    """The embedded default, with one inference thread (the same operator order on every machine)."""
-    return config_from_toml('[perception]\nthreads = 1\n', "replay")
+    """The embedded default, with one inference thread and the FP32 model (the same operators in the
+    same order on every machine; ``precision = "auto"`` would take INT8 on some CPUs)."""
+    return config_from_toml('[perception]\nthreads = 1\nprecision = "fp32"\n', "replay")
 
 
 def save_inputs(inputs: Inputs, path: Path = INPUTS) -> None:
