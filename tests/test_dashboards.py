@@ -314,8 +314,8 @@ def test_the_recording_decodes_channel_by_channel_and_holds_what_zenoh_carried(v
         seen = {seq: message for seq, (message, _) in voyage.seen.items()}
     recorded = [m.decoded for m in topics["/usv/detections"]]
     assert len(recorded) >= 5
-    assert sum(m.seq in seen for m in recorded) >= len(recorded) - 2  # the recorder may start before our subscriber
-    assert all(m == seen[m.seq] for m in recorded if m.seq in seen)  # exactly what zenoh carried
+    after = [m for m in recorded if m.seq >= min(seen)]  # the recorder may hear the first few before we do
+    assert len(after) >= 5 and all(m == seen.get(m.seq) for m in after)  # exactly what zenoh carried
     assert all(m.log_time_ns == m.decoded.stamp.wall_ns for m in topics["/usv/detections"])  # at capture time
     image = topics["/camera/image"][-1].decoded
     frame = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
