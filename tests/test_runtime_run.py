@@ -21,6 +21,7 @@ from edge_runtime import config as config_module
 from edge_runtime.cli import main as usv_edge
 from edge_runtime.config import config_from_toml
 from edge_runtime.interfaces.messages import decode_detections, decode_status
+from edge_runtime.mavlink.sim_autopilot import SIM_ORIGIN_DEG
 from edge_runtime.precision import choose_precision
 from edge_runtime.runtime import preflight
 from edge_runtime.runtime.processes import ProcessSpec
@@ -202,7 +203,7 @@ def test_embedded_default_runs_the_sim_world_with_the_bundled_model(tmp_path: Pa
     models = [status.model for status in statuses_seen if status.model]
     assert models and models[-1] == expected, (models[-1:], expected)
     # the whole MAVLink path: the simulated autopilot heard, named so, its pose on the detections
-    assert placed and all(abs(lat - 52.37) < 0.01 for lat in placed), placed[:5]
+    assert placed and all(abs(lat - SIM_ORIGIN_DEG[0]) < 0.01 for lat in placed), placed[:5]
     components = statuses_seen[-1].components
     assert components["sim_autopilot"].state == "ok" and "simulated autopilot" in components["sim_autopilot"].reason
     # overall health ok once perception keeps up (degraded before, with its reason in brackets), and

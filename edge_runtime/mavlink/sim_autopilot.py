@@ -13,8 +13,8 @@ it), and as ``autopilot_system`` / ``autopilot_component``
 - counts the OBSTACLE_DISTANCE it receives and logs once a minute the rate and the nearest sector.
 
 Pose: with ``camera.driver = "sim"`` the synthetic world's own vessel, which heads along the world's
-+Z (taken as north; it never yaws or rolls) at each scene's speed, from ``SIM_ORIGIN_DEG`` (an
-arbitrary point: the world has no geography). Its clock starts with this process, not with the
++Z (taken as north; it never yaws or rolls) at each scene's speed, from ``SIM_ORIGIN_DEG`` (a
+point on open water picked for the demo: the world has no geography). Its clock starts with this process, not with the
 sensors', so the pose may be a second or two of travel off the camera's. With any other driver:
 ``SIM_ORIGIN_DEG``, at rest.
 
@@ -41,7 +41,7 @@ from edge_runtime.runtime.lifecycle import stop_requested, wait_for_stop
 from edge_runtime.runtime.logs import RateLimitedLog
 
 PEER_SCHEME = {"udpout": "udpin", "udpin": "udpout"}  # the bridge's link kind -> ours
-SIM_ORIGIN_DEG = (52.3702, 4.8952)  # where the simulated vessel starts (lat, lon)
+SIM_ORIGIN_DEG = (52.5, 5.2)  # where the simulated vessel starts (lat, lon): open water, the Markermeer
 HEARTBEAT_PERIOD_S = 1.0
 POSE_PERIOD_S = 0.1  # ATTITUDE and GLOBAL_POSITION_INT until the bridge asks for another interval
 SUMMARY_PERIOD_S = 60.0
