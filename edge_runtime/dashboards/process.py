@@ -10,6 +10,7 @@ never wait for it, and when it fails the runtime is "degraded", never blind.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -25,6 +26,7 @@ from edge_runtime.dashboards.foxglove_view import FoxgloveView, Mounting
 from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, StatusMsg
 
 POLL_S = 0.02
+NICENESS = 10  # the views run behind perception when the CPU is short (os.nice: lower priority)
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +122,7 @@ def main(config: RuntimeConfig, instance: str, name: str) -> None:
     from edge_runtime.runtime.health import HealthReporter
     from edge_runtime.runtime.lifecycle import stop_requested
 
+    os.nice(NICENESS)
     health = HealthReporter(instance, name)
 
     def started(dashboard: Dashboard) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -174,9 +175,11 @@ def record(connect: list[str], prefix: str, section: RecorderConfig, name: str, 
 
 def main(config: RuntimeConfig, instance: str, name: str) -> None:
     """Process entry (runtime/processes.py, ``recorder``)."""
+    from edge_runtime.dashboards.process import NICENESS
     from edge_runtime.runtime.health import HealthReporter
     from edge_runtime.runtime.lifecycle import stop_requested
 
+    os.nice(NICENESS)
     health = HealthReporter(instance, name)
     camera = {key: getattr(config.camera, key) for key in ("width", "height", "hfov_deg", "height_m", "pitch_deg")}
 
