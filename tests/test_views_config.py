@@ -3,6 +3,7 @@ the embedded default, on in the vessel example, never critical; mistakes name th
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from edge_runtime.config import ConfigError, config_from_toml, load_config
+from edge_runtime.dashboards.process import NICENESS
 from edge_runtime.runtime.processes import enabled_processes
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "config" / "usv-edge.example.toml"
@@ -68,10 +70,6 @@ def test_the_recorder_process_reports_a_folder_it_cannot_write_as_degraded(tmp_p
         record = wait_until(degraded, 90, "the recorder saying it cannot record")
         assert record["reason"].startswith(f"cannot write in {out}")
         assert supervisor.processes()["recorder"]["restarts"] == 0
-        import os
-
-        from edge_runtime.dashboards.process import NICENESS
-
         pid = supervisor.processes()["recorder"]["pid"]  # it runs behind perception when the CPU is short
         assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)
     finally:
