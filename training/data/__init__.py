@@ -3,10 +3,24 @@ the one image normalisation (normalize.py) that training, evaluation and export 
 
 from __future__ import annotations
 
+import importlib
+from typing import Any
+
 from training.data.augment import AugmentConfig
-from training.data.dataset import WaterScenesDataset, segmentation_target
-from training.data.loader import Batch, EpochSampler, build_loader, collate
-from training.data.normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
+
+# Loaded on first use (PEP 562): these need torch, and the experiment config imports AugmentConfig
+# from here while `usv-train --help` and config checks must not pay for torch.
+_LAZY = {
+    "WaterScenesDataset": "dataset", "segmentation_target": "dataset", "Batch": "loader", "EpochSampler": "loader",
+    "build_loader": "loader", "collate": "loader", "IMAGENET_MEAN": "normalize", "IMAGENET_STD": "normalize",
+    "normalize_images": "normalize",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
 
 __all__ = [
     "IMAGENET_MEAN",
