@@ -37,6 +37,7 @@ from edge_runtime.inference import OnnxModel, session_options  # noqa: E402
 from edge_runtime.model_metadata import ModelMetadata  # noqa: E402
 from training.export.export import quiet_exporter  # noqa: E402
 from training.model import build_model  # noqa: E402
+from training.model.config import PAPER_FAITHFUL  # noqa: E402
 from training.model.summary import count_flops_by_module, summarize  # noqa: E402
 
 BUNDLED_INT8 = BUNDLED_MODEL.with_suffix(".int8.onnx")
@@ -121,7 +122,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", action="append", type=Path, default=[], metavar="FILE.onnx",
                         help="an exported model to time; repeat (default: the bundled FP32 and INT8 files); the "
-                             "first one's model and input size size the reference")
+                             "first one's FLOPs at its input size size the reference (give models of one input size)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--runs", type=int, default=30)
@@ -136,8 +137,12 @@ def main() -> int:
     ours = [OnnxModel(path, intra_op_threads=args.threads) for path in paths]
     metadata = ours[0].metadata
     width, height = metadata.input_size
-    flops = model_flops(metadata)
-    shape = reference_shape(flops, height, width)
+    for path, model in zip(paths, ours):
+        if model.metadata.input_size != metadata.input_size:
+            parser.error(f"{path} takes {model.metadata.input_size[0]}x{model.metadata.input_size[1]}, {paths[0]} "
+                         f"{width}x{height}: one reference serves one input size")
+    flops = [model_flops(model.metadata) for model in ours]
+    shape = reference_shape(flops[0], height, width)
     network = reference_network(shape)
     reference_input = torch.randn(1, 3, height, width, generator=torch.Generator().manual_seed(0))
     reference_flops = sum(count_flops_by_module(network, (reference_input,)).values())
@@ -162,10 +167,13 @@ def main() -> int:
 
     reference_ms = stats(samples[-1])
     results = []
-    for path, model, timings in zip(paths, ours, samples):
+    for path, model, flops_of_model, timings in zip(paths, ours, flops, samples):
         timing = stats(timings)
-        results.append({"model": str(path), "precision": model.metadata.precision, "flops": flops,
-                        "ms": timing, "gflops_per_s": round(flops / timing["median"] / 1e6, 2),
+        switches = model.metadata.source.get("config", {}).get("model", {}).get("switches", {})
+        options = {name: switches[name] for name in PAPER_FAITHFUL if name in switches}  # the speed options
+        results.append({"model": str(path), "precision": model.metadata.precision, "options": options,
+                        "input": list(model.metadata.input_size), "flops": flops_of_model,
+                        "ms": timing, "gflops_per_s": round(flops_of_model / timing["median"] / 1e6, 2),
                         "ratio": round(timing["median"] / reference_ms["median"], 3)})
     print(json.dumps({
         "benchmark": "ceiling",
