@@ -99,6 +99,7 @@ class Supervisor:
         self._context = multiprocessing.get_context("spawn")
         self._health: HealthReporter | None = None
         self._next_health_check = 0.0
+        self._unreaped: list[BaseProcess] = []  # declared failed while SIGKILL had not landed yet
         self.stopping = False
 
     # --- starting and watching -------------------------------------------------------------
@@ -128,6 +129,7 @@ class Supervisor:
         if self.stopping:
             return
         now = time.monotonic()
+        self._reap()
         for child in self.children.values():
             if child.process is not None and not child.process.is_alive():
                 self._failed(child, exit_reason(child.process.exitcode), now)
@@ -161,12 +163,21 @@ class Supervisor:
         pid = child.process.pid if child.process is not None else -1
         if child.process is not None:
             child.process.join(0)
-            child.process.close()
+            if child.process.is_alive():  # a busy machine: closing it now would raise ValueError
+                self._unreaped.append(child.process)
+            else:
+                child.process.close()
         child.process = None
         delay = child.backoff.failed(now)
         child.restart_at = now + delay
         child.last_reason = reason
         log.error("%s (pid %d) %s; restart %d in %.1f s", child.spec.name, pid, reason, child.restarts + 1, delay)
+
+    def _reap(self) -> None:
+        """Close the processes declared failed before SIGKILL had ended them, once it has."""
+        for process in [p for p in self._unreaped if not p.is_alive()]:
+            process.close()
+            self._unreaped.remove(process)
 
     def processes(self) -> dict[str, dict]:
         """Per process: pid, running, critical, restarts, last exit reason."""
@@ -214,6 +225,9 @@ class Supervisor:
             child.process.kill()
         for child in killed:
             child.process.join(KILL_GRACE_S / 2)
+        for process in self._unreaped:
+            process.kill()
+            process.join(KILL_GRACE_S / 2)
         if self._health is not None:
             self._health.close()
             self._health = None
