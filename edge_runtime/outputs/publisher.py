@@ -42,12 +42,12 @@ from edge_runtime.interfaces.messages import (
     plain,
     split_perception,
 )
-from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.interfaces.pose import VesselPoseReader, georeference_detections
+from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.outputs.zenoh_session import open_session
 from edge_runtime.precision import choose_precision
-from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime import streams
+from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime.lifecycle import stop_requested
 from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes

@@ -86,10 +86,6 @@ def check_mavlink(config: RuntimeConfig) -> None:
         raise StartupError(str(error)) from None
 
 
-def preflight(config: RuntimeConfig, model_from_option: bool = False) -> ModelMetadata:
-    check_files(config)
-    check_mavlink(config)
-    return check_model(config, model_from_option)
 def check_rings(config: RuntimeConfig) -> None:
     """Every stream a process reads is written under this configuration, and the rings fit in /dev/shm."""
     from edge_runtime.runtime.processes import enabled_processes
@@ -101,4 +97,8 @@ def check_rings(config: RuntimeConfig) -> None:
         raise StartupError(str(error)) from None
 
 
+def preflight(config: RuntimeConfig, model_from_option: bool = False) -> ModelMetadata:
+    check_files(config)
     check_rings(config)
+    check_mavlink(config)
+    return check_model(config, model_from_option)
