@@ -28,6 +28,25 @@ def run_parsed(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> i
     return int(args.handler(args) or 0)
 
 
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # the embedded default's [zenoh] listen
+
+
+def add_runtime_endpoint_args(parser: argparse.ArgumentParser) -> None:
+    """--connect and --prefix of every command that subscribes to a running runtime over zenoh;
+    ``args.connect`` is always a list (the runtime on this computer unless told otherwise)."""
+    from edge_runtime.topics import ANY_VESSEL_PREFIX
+
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help=f"zenoh endpoint of the runtime (repeatable; default {DEFAULT_CONNECT})")
+    parser.add_argument("--prefix", default=ANY_VESSEL_PREFIX,
+                        help="key prefix of the runtime's topics (default %(default)s, every vessel: give "
+                             "usv/NAME/perception when several vessels share the network)")
+
+
+def runtime_endpoints(args: argparse.Namespace) -> list[str]:
+    return args.connect or [DEFAULT_CONNECT]
+
+
 def parse_wh(text: str) -> tuple[int, int]:
     """'WxH' (an image size, as cameras state it) -> (width, height)."""
     return _parse_pair(text, "WxH", "640x360")

@@ -48,6 +48,9 @@ TOPICS: tuple[Topic, ...] = (
 TOPIC_BY_SUFFIX: dict[str, Topic] = {t.suffix: t for t in TOPICS}
 
 
+ANY_VESSEL_PREFIX = "usv/*/perception"  # what a dashboard subscribes to when it is not told which vessel
+
+
 def default_prefix(vessel: str) -> str:
     return f"usv/{vessel}/perception"
 

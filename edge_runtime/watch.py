@@ -17,6 +17,7 @@ from typing import Any, TextIO
 import zenoh
 
 from edge_runtime import topics
+from edge_runtime.cli_support import add_runtime_endpoint_args, runtime_endpoints
 from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError, StatusMsg, decode_info
 from edge_runtime.outputs.zenoh_session import zenoh_config
 
@@ -40,10 +41,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("key", nargs="?", default="**", metavar="KEY",
                         help="topic name or key expression (default: every key under --prefix)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint of the runtime (repeatable; default tcp/127.0.0.1:7447)")
-    parser.add_argument("--prefix", default="usv/*/perception",
-                        help="key prefix of the runtime's topics (default: %(default)s)")
+    add_runtime_endpoint_args(parser)
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds (default: run until Ctrl-C); exit 1 if nothing arrived")
     parser.add_argument("--interval", type=float, default=1.0, metavar="S", help="seconds between refreshes")
@@ -177,7 +175,7 @@ def _info_line(session: zenoh.Session, prefix: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    return watch(args.key, args.connect or ["tcp/127.0.0.1:7447"], args.prefix, args.duration, args.interval,
+    return watch(args.key, runtime_endpoints(args), args.prefix, args.duration, args.interval,
                  sys.stdout)
 
 

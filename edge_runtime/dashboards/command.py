@@ -10,9 +10,9 @@ import sys
 import time
 from pathlib import Path
 
+from edge_runtime.cli_support import add_runtime_endpoint_args, runtime_endpoints
 from edge_runtime.config import DashboardConfig
 
-ANY_VESSEL = "usv/*/perception"
 
 
 
@@ -30,11 +30,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "  usv-edge foxglove --prefix usv/vessel-1/perception --web-port 0   # no crew page",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint of the runtime (repeatable; default tcp/127.0.0.1:7447)")
-    parser.add_argument("--prefix", default=ANY_VESSEL,
-                        help="key prefix of one runtime's topics (default %(default)s: give it when several "
-                             "vessels share the network)")
+    add_runtime_endpoint_args(parser)
     parser.add_argument("--host", default="127.0.0.1", help="address both servers bind (default %(default)s; "
                         "0.0.0.0 = every interface)")
     parser.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default %(default)s; 0 = off)")
@@ -62,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
               f"| crew page: {dashboard.page.url}" if dashboard.page else "| crew page: off", flush=True)
 
     try:
-        serve(args.connect or ["tcp/127.0.0.1:7447"], args.prefix, section,
+        serve(runtime_endpoints(args), args.prefix, section,
               lambda: end is not None and time.monotonic() >= end, started)
     except (RuntimeError, ValueError, OSError) as error:
         print(f"usv-edge foxglove: {error}", file=sys.stderr)

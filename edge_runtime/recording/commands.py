@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from edge_runtime.cli_support import add_runtime_endpoint_args, runtime_endpoints
+
 
 def register(commands: argparse._SubParsersAction) -> None:
     record = commands.add_parser(
@@ -29,9 +31,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     record.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder of the recording's files")
     record.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    record.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint of the runtime (repeatable; default tcp/127.0.0.1:7447)")
-    record.add_argument("--prefix", default="usv/*/perception", help="key prefix of the runtime (default %(default)s)")
+    add_runtime_endpoint_args(record)
     record.add_argument("--instance", metavar="NAME",
                         help="runtime instance whose camera and radar rings to read (default: the one running "
                              "here, if there is exactly one)")
@@ -99,7 +99,7 @@ def run_record(args: argparse.Namespace) -> int:
               file=sys.stderr)
     end = None if args.duration is None else time.monotonic() + args.duration
     try:
-        recorder = record(args.connect or ["tcp/127.0.0.1:7447"], args.prefix, section, config.vessel.name, instance,
+        recorder = record(runtime_endpoints(args), args.prefix, section, config.vessel.name, instance,
                           None, lambda: end is not None and time.monotonic() >= end)
     except (RuntimeError, ValueError) as error:
         print(f"usv-edge record: {error}", file=sys.stderr)
