@@ -27,6 +27,6 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def model_path(pytestconfig: pytest.Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The random-weights nano of `untrained_model`, cached across sessions by pytest's cache."""
-    cache = pytestconfig.cache  # None with -p no:cacheprovider: then once per session
+    cache = getattr(pytestconfig, "cache", None)  # absent with -p no:cacheprovider: then once per session
     folder = Path(cache.mkdir("usv-edge-test-model")) if cache is not None else tmp_path_factory.getbasetemp()
     return untrained_model(folder)
