@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from edge_runtime.precision import cpu_flags  # noqa: E402
 from edge_runtime.synth.cli import write_frames  # noqa: E402
 from edge_runtime.synth.world import SynthConfig, SyntheticWorld  # noqa: E402
 from training.engine.config import PRECISIONS, ConfigError, load_config  # noqa: E402
@@ -42,15 +43,6 @@ def parse_precisions(text: str) -> list[str]:
     if not names or unknown:
         raise argparse.ArgumentTypeError(f"choose from {', '.join(PRECISIONS)}, comma-separated; got {text!r}")
     return names
-
-
-def cpu_flags() -> list[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text(encoding="utf-8")
-    except OSError:
-        return []
-    words = set(text.split())
-    return [flag for flag in BF16_FLAGS if flag in words]
 
 
 def main() -> int:
@@ -116,7 +108,7 @@ def main() -> int:
                     }
                     for name in trainers
                 ],
-                "cpu_flags": cpu_flags(),
+                "cpu_flags": sorted(set(BF16_FLAGS) & cpu_flags()),
                 "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                 "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine(),
