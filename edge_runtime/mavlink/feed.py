@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from edge_runtime.interfaces.messages import MessageError, PerceptionFrame, decode_perception
 from edge_runtime.mavlink.link import mavlink
@@ -82,6 +82,40 @@ def feed_state(frame: PerceptionFrame | None, now_ns: int, stale_ms: float) -> F
     if frame.detections.degraded:
         return FeedState("degraded", ", ".join(frame.detections.degraded))
     return FeedState("ok")
+
+
+@dataclass(frozen=True)
+class ObstacleDistance:
+    """The fields of one OBSTACLE_DISTANCE, named as the MAVLink message names them."""
+
+    time_usec: int  # the capture, on the autopilot's clock once TIMESYNC answered, on the UTC clock until then
+    sensor_type: int
+    distances: list[int]
+    increment: int  # whole degrees, for receivers that ignore increment_f
+    min_distance: int
+    max_distance: int
+    increment_f: float
+    angle_offset: float
+    frame: int
+
+
+def frame_reading(mapper: SectorMapper, frame: PerceptionFrame) -> SectorReading:
+    """The sectors of one perception frame: its grid and its ranged detections."""
+    return mapper.reading(frame.grid, detection_positions(frame.detections.detections))
+
+
+def obstacle_distance(frame: PerceptionFrame | None, reading: SectorReading | None, now_ns: int, stale_ms: float,
+                      timesync: TimeSync) -> ObstacleDistance | None:
+    """What the feed sends for this frame at ``now_ns`` (monotonic): None with no frame or a stale one."""
+    if frame is None or reading is None or not is_fresh(capture_ns(frame), now_ns, stale_ms):
+        return None
+    capture = frame.detections.stamp
+    aligned = timesync.to_autopilot_ns(capture.mono_ns)
+    return ObstacleDistance(
+        (aligned if aligned is not None else capture.wall_ns) // 1000, mavlink.MAV_DISTANCE_SENSOR_RADAR,
+        [int(d) for d in reading.distances_cm], max(1, min(255, round(reading.increment_f))),
+        reading.min_distance_cm, reading.max_distance_cm, reading.increment_f, reading.angle_offset,
+        mavlink.MAV_FRAME_BODY_FRD)
 
 
 def statustext_chunks(text: str, text_id: int) -> list[tuple[int, int, bytes]]:
@@ -215,7 +249,7 @@ class ObstacleFeed:
             limited.warning("perception record %d skipped: %s", record.stamp.seq, error)
             return
         self.frame = frame
-        self.reading = self.mapper.reading(frame.grid, detection_positions(frame.detections.detections))
+        self.reading = frame_reading(self.mapper, frame)
         self.health.tick("perception")
 
     def _update_state(self, now: float) -> None:
@@ -245,22 +279,16 @@ class ObstacleFeed:
     def _send_obstacles(self) -> None:
         """OBSTACLE_DISTANCE (and the 3-D objects) of the current frame, only while it is fresh."""
         frame, reading = self.frame, self.reading
-        if frame is None or reading is None:
+        message = obstacle_distance(frame, reading, time.monotonic_ns(), self.stale_ms, self.timesync)
+        if frame is None or message is None:
             return
-        if not is_fresh(capture_ns(frame), time.monotonic_ns(), self.stale_ms):
-            return
-        capture = frame.detections.stamp
-        aligned = self.timesync.to_autopilot_ns(capture.mono_ns)
-        time_usec = (aligned if aligned is not None else capture.wall_ns) // 1000
-        distances = [int(d) for d in reading.distances_cm]
-        increment = max(1, min(255, round(reading.increment_f)))  # for receivers that ignore increment_f
-        self._send(lambda mav: mav.obstacle_distance_send(
-            time_usec, mavlink.MAV_DISTANCE_SENSOR_RADAR, distances, increment, reading.min_distance_cm,
-            reading.max_distance_cm, reading.increment_f, reading.angle_offset, mavlink.MAV_FRAME_BODY_FRD))
+        self._send(lambda mav: mav.obstacle_distance_send(**asdict(message)))
         self.health.count("obstacle_distance_sent")
         self.health.tick("obstacle_distance")
         if self.obstacle_3d:
-            self._send_objects(frame, (aligned if aligned is not None else capture.mono_ns) // 1_000_000)
+            capture = frame.detections.stamp.mono_ns
+            aligned = self.timesync.to_autopilot_ns(capture)
+            self._send_objects(frame, (aligned if aligned is not None else capture) // 1_000_000)
 
     def _send_objects(self, frame: PerceptionFrame, time_boot_ms: int) -> None:
         layout = self.layout

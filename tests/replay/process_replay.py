@@ -1,9 +1,13 @@
-"""Process replay for perception, as openpilot does it: the inputs perception read from its streams
-during a short run of the embedded default configuration (the sim world, the bundled model) are
-kept in tests/data/replay/perception/; the process logic (``Pipeline.camera_frame``, what the
-perception loop calls per camera frame) runs alone on them, and what it produced is compared with
-the stored reference outputs under the tolerances below. A change that alters the outputs fails
-the test until the references are regenerated on purpose: ``python tests/replay/update_refs.py``.
+"""Process replay, as openpilot does it, for two processes: perception (this module) and the MAVLink
+bridge's obstacle feed (mavlink_feed_replay.py, whose inputs are the perception references below).
+
+Perception: the inputs perception read from its streams during a short run of the embedded default
+configuration (the sim world, the bundled model) are kept in tests/data/replay/perception/; the
+process logic (``Pipeline.camera_frame``, what the perception loop calls per camera frame) runs
+alone on them, and what it produced is compared with the stored reference outputs under the
+tolerances below. A change that alters the outputs fails the test until the references are
+regenerated on purpose: ``python tests/replay/update_refs.py`` (which
+then redoes the feed's references on the new ones).
 
 Inputs (``inputs.npz``): per camera frame, the camera record exactly as it was in the ring and the
 radar records perception read beside it (``recent(radar_frames + 4)``), as raw ring payloads with
@@ -21,8 +25,9 @@ import numpy as np
 
 from edge_runtime.config import RuntimeConfig, config_from_toml
 from edge_runtime.inference import OnnxModel
-from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg
+from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, decode_detections, encode_perception
 from edge_runtime.interfaces.records import decode_camera, decode_radar
+from edge_runtime.perception.grid import GridSpec
 from edge_runtime.perception.process import Pipeline
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "replay" / "perception"
@@ -105,6 +110,21 @@ def save_refs(outputs: list[tuple[DetectionsMsg, GridMsg]]) -> None:
     np.savez_compressed(REFS_GRID, **{f"grid_{i}": grid.cells for i, (_, grid) in enumerate(outputs)})
 
 
+def published_payloads(config: RuntimeConfig | None = None) -> list[bytes]:
+    """The perception ring records of the reference outputs: what perception published for each frame
+    (the grid's extent is the configuration's, ``latency_ms`` the ignored field left empty). They are
+    the recorded inputs of the processes that read perception (mavlink_feed_replay.py)."""
+    config = config or replay_config()
+    spec = GridSpec(config.grid.cell_m, config.grid.ahead_m, config.grid.side_m)
+    frames = json.loads(REFS.read_text())["frames"]
+    payloads = []
+    with np.load(REFS_GRID) as grids:
+        for i, fields in enumerate(frames):
+            message = decode_detections(json.dumps({**fields, "latency_ms": {}}))
+            payloads.append(encode_perception(message, spec.message(message.seq, message.stamp, grids[f"grid_{i}"])))
+    return payloads
+
+
 def differences(outputs: list[tuple[DetectionsMsg, GridMsg]]) -> list[str]:
     """Every way the outputs differ from the references beyond the tolerances, one line each."""
     frames = json.loads(REFS.read_text())["frames"]
@@ -112,7 +132,7 @@ def differences(outputs: list[tuple[DetectionsMsg, GridMsg]]) -> list[str]:
     with np.load(REFS_GRID) as grids:
         for i, ((message, grid), expected) in enumerate(zip(outputs, frames)):
             got = json.loads(json.dumps(reference_of(message)))  # tuples as lists, as stored
-            problems += _compare(f"frame {i}", got, expected)
+            problems += compare(f"frame {i}", got, expected, TOLERANCES)
             cells = grids[f"grid_{i}"]
             if cells.shape != grid.cells.shape:
                 problems.append(f"frame {i}: grid {grid.cells.shape}, reference {cells.shape}")
@@ -122,16 +142,19 @@ def differences(outputs: list[tuple[DetectionsMsg, GridMsg]]) -> list[str]:
     return problems
 
 
-def _compare(where: str, got: object, expected: object, field: str = "") -> list[str]:
+def compare(where: str, got: object, expected: object, tolerances: dict[str, float], field: str = "") -> list[str]:
+    """Every difference between ``got`` and ``expected`` (JSON-shaped), one line each naming where;
+    numbers of a field in ``tolerances`` may differ by that much, everything else must be equal."""
     if isinstance(expected, dict) and isinstance(got, dict):
         if got.keys() != expected.keys():
             return [f"{where}: fields {sorted(got)} != reference {sorted(expected)}"]
-        return [p for key in expected for p in _compare(f"{where}.{key}", got[key], expected[key], key)]
+        return [p for key in expected for p in compare(f"{where}.{key}", got[key], expected[key], tolerances, key)]
     if isinstance(expected, list) and isinstance(got, list):
         if len(got) != len(expected):
             return [f"{where}: {len(got)} items, reference {len(expected)}: {got} != {expected}"]
-        return [p for k, (a, b) in enumerate(zip(got, expected)) for p in _compare(f"{where}[{k}]", a, b, field)]
-    tolerance = TOLERANCES.get(field)
+        return [p for k, (a, b) in enumerate(zip(got, expected))
+                for p in compare(f"{where}[{k}]", a, b, tolerances, field)]
+    tolerance = tolerances.get(field)
     if tolerance is not None and isinstance(got, float | int) and isinstance(expected, float | int):
         return [] if abs(got - expected) <= tolerance else [f"{where}: {got} != {expected} (tolerance {tolerance})"]
     return [] if got == expected else [f"{where}: {got!r} != reference {expected!r}"]

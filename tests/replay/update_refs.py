@@ -1,5 +1,8 @@
-"""Regenerate the perception replay references, on purpose, after a change that is meant to alter
-perception's outputs: ``python tests/replay/update_refs.py`` (then look at the diff of refs.json).
+"""Regenerate the process replay references, on purpose, after a change that is meant to alter a
+replayed process's outputs: ``python tests/replay/update_refs.py`` (then look at the diff of the
+refs.json files). It replays perception on its recorded inputs, then the MAVLink obstacle feed on
+perception's new references (the feed's inputs); ``--only mavlink_feed`` redoes the feed's alone,
+after a change to the sector logic or the send rules that leaves perception as it is.
 
 ``--record`` first records new inputs: it runs the real sensors process of the embedded default
 (the sim world) under the supervisor for a few seconds and keeps, for a handful of camera frames,
@@ -17,7 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from process_replay import INPUTS, Inputs, load_inputs, replay_config, run_perception, save_inputs, save_refs
+import mavlink_feed_replay
+from process_replay import (INPUTS, Inputs, load_inputs, published_payloads, replay_config, run_perception, save_inputs,
+                            save_refs)
 
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.runtime import streams
@@ -66,14 +71,24 @@ def record(frames: int = FRAMES) -> Inputs:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--record", action="store_true", help="record new inputs from the sim world first")
+    parser.add_argument("--only", choices=("perception", "mavlink_feed"),
+                        help="regenerate one process's references (default: perception, then the feed on them)")
     args = parser.parse_args()
-    if args.record or not INPUTS.exists():
-        save_inputs(record())
-        print(f"{INPUTS}: {INPUTS.stat().st_size / 1e6:.2f} MB")
-    outputs = run_perception(load_inputs())
-    save_refs(outputs)
-    for i, (message, grid) in enumerate(outputs):
-        print(f"frame {i}: {len(message.detections)} detections, degraded {message.degraded}, grid {grid.counts()}")
+    if args.only != "mavlink_feed":
+        if args.record or not INPUTS.exists():
+            save_inputs(record())
+            print(f"{INPUTS}: {INPUTS.stat().st_size / 1e6:.2f} MB")
+        outputs = run_perception(load_inputs())
+        save_refs(outputs)
+        for i, (message, grid) in enumerate(outputs):
+            print(f"frame {i}: {len(message.detections)} detections, degraded {message.degraded}, grid {grid.counts()}")
+    if args.only != "perception":
+        sent = mavlink_feed_replay.run_feed(published_payloads())
+        mavlink_feed_replay.save_refs(sent)
+        for i, frame in enumerate(sent["frames"]):
+            fresh = frame["fresh_unsynced"]["distances"]
+            print(f"feed frame {i}: {sum(d < 65535 for d in fresh)} of {len(fresh)} sectors observed, "
+                  f"sent at {[clock for clock, message in frame.items() if message]}")
 
 
 if __name__ == "__main__":
