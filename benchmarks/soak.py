@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         while runtime.poll() is None:
             supervisor = read_health(instance, ["supervisor"])["supervisor"]
             if supervisor is not None:
-                table = supervisor.get("extra", {}).get("processes", table)
+                table = supervisor.extra.get("processes", table)
             pids = {"supervisor": runtime.pid} | {n: p["pid"] for n, p in table.items() if p.get("pid")}
             ready = notifications.times("READY=1")
             if ready:  # from the first output on: start-up (imports, model load) is not growth

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 from edge_runtime.config import ConfigError, RuntimeConfig, load_config
 
 if TYPE_CHECKING:  # imported lazily at run time: `usv-edge --help` stays fast
+    from edge_runtime.interfaces.health import HealthRecord
     from edge_runtime.runtime.supervisor import Supervisor
 
 log = logging.getLogger("usv-edge")
@@ -124,29 +125,29 @@ def status_line(supervisor: Supervisor, elapsed_s: int) -> str:
     for record in health.values():
         if record is not None:
             for stream in ("camera", "radar"):
-                rates[stream] = rates.get(stream, 0.0) + record.get("rates_hz", {}).get(stream, 0.0)
+                rates[stream] = rates.get(stream, 0.0) + record.rates_hz.get(stream, 0.0)
     parts = [f"{elapsed_s:4d} s", overall(health, supervisor)]
     parts.append(" ".join(f"{stream} {rate:.1f} Hz" for stream, rate in rates.items()) or "no sensors")
     perception = health.get("perception")
     if perception is not None:
-        total = perception.get("latency_ms", {}).get("total")
+        total = perception.latency_ms.get("total")
         latency = f" {total['p50']:.0f}/{total['p99']:.0f} ms p50/p99" if total else ""
-        parts.append(f"perception {perception.get('rates_hz', {}).get('frames', 0.0):.1f} Hz{latency}")
+        parts.append(f"perception {perception.rates_hz.get('frames', 0.0):.1f} Hz{latency}")
     restarts = sum(c.restarts for c in supervisor.children.values())
-    skipped, lost = frame_gaps({name: record.get("counters", {}) for name, record in health.items() if record})
+    skipped, lost = frame_gaps({name: record.counters for name, record in health.items() if record is not None})
     parts += [f"skipped {sum(skipped.values())} lost {sum(lost.values())}", f"restarts {restarts}"]
     return " | ".join(parts)
 
 
-def overall(health: dict[str, dict | None], supervisor: Supervisor) -> str:
+def overall(health: dict[str, HealthRecord | None], supervisor: Supervisor) -> str:
     """The worst state of any process (a critical one not reporting = failed), with who is at fault."""
     worst, blamed = "ok", []
     for name, record in health.items():
-        state = record["state"] if record is not None else "starting"
+        state = record.state if record is not None else "starting"
         if state == "failed" and not supervisor.children[name].spec.critical:
             state = "degraded"  # the runtime still perceives without it
         if HEALTH_ORDER.index(state) > HEALTH_ORDER.index(worst):
             worst, blamed = state, []
         if state == worst and state != "ok":
-            blamed.append(f"{name}: {record['reason']}" if record is not None and record["reason"] else name)
+            blamed.append(f"{name}: {record.reason}" if record is not None and record.reason else name)
     return worst + (f" ({'; '.join(blamed)})" if blamed else "")

@@ -137,8 +137,8 @@ def test_replay_through_the_driver_process_into_the_rings(dataset: Path) -> None
         assert len(newest_radar.points) > 0 and newest_radar.source.startswith("replay:")
         time.sleep(0.5)  # health is published every 0.25 s
         health = read_health(instance, ["sensors"])["sensors"]
-        assert health["state"] == "ok" and health["counters"]["camera_frames"] >= 6
-        assert health["counters"]["resized_frames"] >= 6
+        assert health.state == "ok" and health.counters["camera_frames"] >= 6
+        assert health.counters["resized_frames"] >= 6
         camera.close()
         radar.close()
     finally:

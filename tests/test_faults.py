@@ -19,6 +19,7 @@ from helpers import (free_port, new_instance, running_publisher, runtime_config,
                      wait_until)
 from test_drivers_replay import SPEED, dataset, replay_config  # noqa: F401 - dataset is a fixture
 
+from edge_runtime.interfaces.health import HealthRecord
 from edge_runtime.interfaces.messages import decode_info, decode_status
 from edge_runtime.run import status_line
 from edge_runtime.runtime.health import HealthReporter, read_health
@@ -85,14 +86,14 @@ def test_a_dead_critical_process_fails_health_at_once_not_after_its_heartbeat_ti
         supervisor.stop()
 
 
-def watch_sensors(supervisor: Supervisor, until, timeout_s: float, what: str) -> list[dict]:
+def watch_sensors(supervisor: Supervisor, until, timeout_s: float, what: str) -> list[HealthRecord]:
     """Poll the supervisor and collect every distinct health record of the driver until ``until(records)``."""
-    records: list[dict] = []
+    records: list[HealthRecord] = []
 
     def seen() -> bool:
         supervisor.poll()
         record = read_health(supervisor.instance, ["sensors"])["sensors"]
-        if record is not None and (not records or record["alive_mono_ns"] != records[-1]["alive_mono_ns"]):
+        if record is not None and (not records or record.alive_mono_ns != records[-1].alive_mono_ns):
             records.append(record)
         return bool(until(records))
 
@@ -115,17 +116,17 @@ def test_a_replay_folder_that_disappears_backs_off_degraded_without_a_log_flood(
     supervisor = Supervisor(config, new_instance(), [SENSORS])
     supervisor.start()
     try:
-        watch_sensors(supervisor, lambda r: r and r[-1]["counters"].get("camera_frames", 0) >= 3, 60, "frames")
+        watch_sensors(supervisor, lambda r: r and r[-1].counters.get("camera_frames", 0) >= 3, 60, "frames")
         capfd.readouterr()
         shutil.rmtree(root)
-        records = watch_sensors(supervisor, lambda r: r[-1]["counters"].get("reconnects", 0) >= 3, 20,
+        records = watch_sensors(supervisor, lambda r: r[-1].counters.get("reconnects", 0) >= 3, 20,
                                 "three reopen attempts")
         log = capfd.readouterr().err
         # (while rmtree is still at work the folder is there but none of its frames is readable)
         lost = ("the folder disappeared while it played", "frames is readable")
-        assert any(why in r["reason"] for r in records for why in lost), [r["reason"] for r in records]
-        assert "no such folder" in records[-1]["reason"]  # then each reopen says why it failed
-        assert {r["state"] for r in records[1:]} == {"degraded"}, [(r["state"], r["reason"]) for r in records]
+        assert any(why in r.reason for r in records for why in lost), [r.reason for r in records]
+        assert "no such folder" in records[-1].reason  # then each reopen says why it failed
+        assert {r.state for r in records[1:]} == {"degraded"}, [(r.state, r.reason) for r in records]
         assert supervisor.processes()["sensors"]["restarts"] == 0  # it backed off instead of getting stuck
         assert log.count("\n") < 40, log[-3000:]  # thousands a second before
     finally:
@@ -142,18 +143,18 @@ def test_driver_back_off_resets_after_a_good_period_and_counters_add_up_over_reo
     supervisor = Supervisor(config, new_instance(), [SENSORS])
     supervisor.start()
     try:
-        counted = lambda r: r and r[-1]["counters"].get("bad_images", 0) >= 2
-        before = watch_sensors(supervisor, counted, 60, "two passes over the bad image")[-1]["counters"]
+        counted = lambda r: r and r[-1].counters.get("bad_images", 0) >= 2
+        before = watch_sensors(supervisor, counted, 60, "two passes over the bad image")[-1].counters
         root.rename(away)  # lost until the back-off reached its cap
-        watch_sensors(supervisor, lambda r: "reopening in 1.2 s" in r[-1]["reason"], 20, "the back-off at its cap")
+        watch_sensors(supervisor, lambda r: "reopening in 1.2 s" in r[-1].reason, 20, "the back-off at its cap")
         away.rename(root)
-        back = watch_sensors(supervisor, lambda r: r[-1]["state"] == "ok", 20, "data again")[-1]["counters"]
+        back = watch_sensors(supervisor, lambda r: r[-1].state == "ok", 20, "data again")[-1].counters
         assert back["bad_images"] >= before["bad_images"]  # totals, not the new source's own count
         time.sleep(1.5)  # longer than the longest wait: a good period
         root.rename(away)
-        lost = watch_sensors(supervisor, lambda r: "reopening" in r[-1]["reason"], 20, "the next loss")[-1]
-        assert "reopening in 0.3 s" in lost["reason"], lost["reason"]  # not the 1.2 s of before
-        assert lost["counters"]["bad_images"] >= back["bad_images"] and lost["counters"]["reconnects"] >= 3
+        lost = watch_sensors(supervisor, lambda r: "reopening" in r[-1].reason, 20, "the next loss")[-1]
+        assert "reopening in 0.3 s" in lost.reason, lost.reason  # not the 1.2 s of before
+        assert lost.counters["bad_images"] >= back["bad_images"] and lost.counters["reconnects"] >= 3
     finally:
         supervisor.stop()
 
@@ -220,9 +221,9 @@ def test_a_bad_file_in_every_frame_is_counted_but_logged_once_per_window(
     supervisor = Supervisor(replay_config(root, speed=SPEED, loop=True), new_instance(), [SENSORS])
     supervisor.start()
     try:
-        records = watch_sensors(supervisor, lambda r: r and r[-1]["counters"].get("bad_radar", 0) >= 20, 60,
+        records = watch_sensors(supervisor, lambda r: r and r[-1].counters.get("bad_radar", 0) >= 20, 60,
                                 "twenty bad radar files")
-        assert records[-1]["counters"]["camera_frames"] >= 15  # the images still play
+        assert records[-1].counters["camera_frames"] >= 15  # the images still play
         lines = [line for line in capfd.readouterr().err.splitlines() if "replay: skipped" in line]
         assert 1 <= len(lines) <= 2, lines  # one per 10 s window, the rest counted into the next
     finally:

@@ -13,7 +13,7 @@ from helpers import new_instance
 from edge_runtime.interfaces.health import HealthRecord, decode_health, encode_health
 from edge_runtime.interfaces.messages import MessageError
 from edge_runtime.runtime import streams
-from edge_runtime.runtime.health import HealthReporter, read_health
+from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
 from edge_runtime.runtime.shm import LatestRing, unlink_instance
 from edge_runtime.runtime.stamps import Stamp
 
@@ -55,9 +55,31 @@ def test_a_malformed_record_in_the_ring_is_refused_and_said_once(caplog: pytest.
         reporter.count("frames", 2)
         reporter.publish()
         record = read_health(instance, ["worker"])["worker"]
-        assert record["counters"] == {"frames": 2} and "left out" in record["extra"]["error"]
-        assert dataclasses.asdict(reporter.snapshot()).keys() == record.keys()
+        assert record.counters == {"frames": 2} and "left out" in record.extra["error"]
+        assert isinstance(record, HealthRecord) and record.name == "worker" and record.age_s is not None
         reporter.close()
         ring.close()
     finally:
         unlink_instance(instance)
+
+
+def test_the_supervisor_table_corrects_the_typed_records() -> None:
+    """A process seen dead is failed at once, a restarted one starting until its new pid reports;
+    what else the last record said stays."""
+    last = dataclasses.replace(GOOD, age_s=0.1)
+    table = {"perception": {"pid": 43, "running": True, "restarts": 1, "last_exit": "killed by signal SIGKILL"},
+             "mavlink": {"pid": None, "running": False, "restarts": 2, "last_exit": "exit code 1"},
+             "sensors": {"pid": None, "running": False, "restarts": 0, "last_exit": None}}
+    records = {"perception": last, "mavlink": dataclasses.replace(GOOD, name="mavlink"), "sensors": None,
+               "publisher": None}
+    corrected = with_process_table(records, table)
+    restarted = corrected["perception"]
+    assert (restarted.state, restarted.pid) == ("starting", 43) and "restarted as pid 43" in restarted.reason
+    assert restarted.counters == GOOD.counters and restarted.age_s == 0.1
+    down = corrected["mavlink"]
+    assert (down.state, down.pid, down.rates_hz) == ("failed", None, {})
+    assert down.reason == "down (exit code 1); 2 restarts so far" and down.counters == GOOD.counters
+    never = corrected["sensors"]  # down before it ever reported
+    assert isinstance(never, HealthRecord) and (never.name, never.state, never.pid) == ("sensors", "failed", None)
+    assert never.reason == "down (not running); 0 restarts so far"
+    assert corrected["publisher"] is None and records["perception"] is last  # not in the table; input untouched

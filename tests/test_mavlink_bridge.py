@@ -276,7 +276,7 @@ def test_a_dropped_tcp_link_is_reopened_without_restarting_the_bridge() -> None:
         assert of_type(autopilot.received, "HEARTBEAT")
         assert rig.process.is_alive() and rig.process.pid == pid
         health = read_health(rig.instance, ["mavlink"])["mavlink"]
-        assert health["counters"]["links_opened"] >= 2 and health["counters"]["link_errors"] >= 1
+        assert health.counters["links_opened"] >= 2 and health.counters["link_errors"] >= 1
     finally:
         stop_bridge(rig)
         autopilot.close()
@@ -319,11 +319,11 @@ def test_a_key_file_others_can_read_keeps_the_bridge_down_and_says_chmod(tmp_pat
     try:
         deadline = time.monotonic() + 20.0
         health = None
-        while time.monotonic() < deadline and (health is None or health["state"] != "failed"):
+        while time.monotonic() < deadline and (health is None or health.state != "failed"):
             time.sleep(0.1)
             health = read_health(rig.instance, ["mavlink"])["mavlink"]
-        assert health is not None and health["state"] == "failed"
-        assert "chmod 600" in health["reason"] and str(key_file) in health["reason"]
+        assert health is not None and health.state == "failed"
+        assert "chmod 600" in health.reason and str(key_file) in health.reason
         rig.write()
         assert not autopilot.pump(0.5), "nothing is sent, unsigned or otherwise"
         assert rig.process.is_alive()  # down on purpose, not crash-looping
@@ -377,8 +377,8 @@ def test_one_forged_packet_with_the_last_timestamp_does_not_switch_signing_off(t
         feed(rig, autopilot, 0.5)
         assert of_type(autopilot.received, "OBSTACLE_DISTANCE"), "and the feed runs on"
         health = read_health(rig.instance, ["mavlink"])["mavlink"]
-        assert health["counters"]["signature_rejected"] >= 1 and health["counters"]["signature_bad"] >= 1
-        assert health["state"] == "ok", health["reason"]
+        assert health.counters["signature_rejected"] >= 1 and health.counters["signature_bad"] >= 1
+        assert health.state == "ok", health.reason
     finally:
         stop_bridge(rig)
         autopilot.close()
@@ -401,10 +401,10 @@ def test_only_the_configured_autopilot_moves_the_pose(udp_rig: tuple[Rig, Autopi
             lats.add(pose.lat_deg if pose is not None else None)
     assert lats == {52.0}, lats
     health = read_health(rig.instance, ["mavlink"])["mavlink"]
-    assert health["counters"]["other_autopilot_heartbeats"] >= 10
-    assert health["state"] == "degraded" and "another autopilot appeared (system 77 component 1)" in health["reason"]
-    assert health["extra"]["autopilot"] == "system 1 component 1: heard"
-    assert health["extra"]["other_autopilots"] == ["system 77 component 1"]
+    assert health.counters["other_autopilot_heartbeats"] >= 10
+    assert health.state == "degraded" and "another autopilot appeared (system 77 component 1)" in health.reason
+    assert health.extra["autopilot"] == "system 1 component 1: heard"
+    assert health.extra["other_autopilots"] == ["system 77 component 1"]
     asked = {m.target_system for m in of_type(autopilot.received, "COMMAND_LONG")}
     assert asked == {1}, "pose streams are asked of the configured autopilot only"
 
@@ -435,7 +435,7 @@ def test_latency_at_the_bound_is_one_steady_stale_and_no_stale_frame_is_sent(udp
     assert len(beats) <= window_s / 0.5 + 1, f"{len(beats)} HEARTBEATs in {window_s:.1f} s"
     assert all(b.system_status == mavlink.MAV_STATE_CRITICAL for b in beats[1:])
     health = read_health(rig.instance, ["mavlink"])["mavlink"]
-    assert health["counters"]["feed_stops"] == 1 and health["counters"]["stale_crossings"] >= 5
+    assert health.counters["feed_stops"] == 1 and health.counters["stale_crossings"] >= 5
     feed(rig, autopilot, 3.0)  # fresh again for longer than the 2 s hold
     assert "perception ok" in of_type(autopilot.received, "STATUSTEXT")[-1].text
     assert of_type(autopilot.received, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_ACTIVE

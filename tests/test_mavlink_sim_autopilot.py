@@ -14,6 +14,7 @@ from helpers import new_instance, specs, wait_until
 from test_mavlink_bridge import OBSTACLE_BEARING, OBSTACLE_RANGE, free_port, scene_frame
 
 from edge_runtime.config import ConfigError, config_from_toml, loopback_udp
+from edge_runtime.interfaces.health import HealthRecord
 from edge_runtime.interfaces.pose import VesselPoseReader, georeference_detections
 from edge_runtime.interfaces.messages import split_perception
 from edge_runtime.mavlink.sim_autopilot import SIM_ORIGIN_DEG
@@ -35,8 +36,8 @@ def start(tmp_path: Path, url: str, extra: str = "", names: tuple[str, ...] = ("
     return supervisor
 
 
-def health_of(supervisor: Supervisor, name: str) -> dict:
-    return read_health(supervisor.instance, [name])[name] or {}
+def health_of(supervisor: Supervisor, name: str) -> HealthRecord | None:
+    return read_health(supervisor.instance, [name])[name]
 
 
 @pytest.mark.parametrize("bridge_side, signed", [("udpout", False), ("udpin", True)])
@@ -48,26 +49,27 @@ def test_the_bridge_hears_the_simulated_autopilot_and_says_so(tmp_path: Path, br
                        f'signing_key_file = "{key}"' if signed else "")
     perception = streams.open_writer(streams.PERCEPTION, supervisor.instance, supervisor.config)
     try:
-        def bridge_ok() -> dict | None:
+        def bridge_ok() -> HealthRecord | None:
             stamp = Stamp.now(int(time.monotonic() * 1000))
             perception.write(scene_frame(stamp.seq, stamp), stamp)  # perception at ~20 Hz meanwhile
             supervisor.poll()
             bridge = health_of(supervisor, "mavlink")
             sim = health_of(supervisor, "sim_autopilot")
-            done = bridge.get("state") == "ok" and sim.get("counters", {}).get("obstacle_distance_received", 0) >= 20
+            done = (bridge is not None and bridge.state == "ok" and sim is not None
+                    and sim.counters.get("obstacle_distance_received", 0) >= 20)
             return bridge if done else None
 
         bridge = wait_until(bridge_ok, 90, "the bridge ok with the simulated autopilot heard")
-        assert bridge["reason"] == "autopilot system 1 component 1 (simulated) heard"
-        assert bridge["extra"]["autopilot"] == "system 1 component 1 (simulated): heard"
-        assert "timesync_rtt_ms" in bridge["extra"]  # TIMESYNC answered
+        assert bridge.reason == "autopilot system 1 component 1 (simulated) heard"
+        assert bridge.extra["autopilot"] == "system 1 component 1 (simulated): heard"
+        assert "timesync_rtt_ms" in bridge.extra  # TIMESYNC answered
         if signed:
-            assert bridge["counters"].get("signature_bad", 0) == 0
+            assert bridge.counters.get("signature_bad", 0) == 0
         sim = health_of(supervisor, "sim_autopilot")
-        assert sim["state"] == "ok" and "simulated autopilot" in sim["reason"] and "not a real vehicle" in sim["reason"]
-        assert sim["counters"]["timesync_answered"] >= 1 and sim["counters"]["commands_answered"] >= 2
-        assert sim["extra"]["attitude_hz"] == sim["extra"]["global_position_int_hz"] == 5.0  # as the bridge asked
-        nearest_m, nearest_deg = sim["extra"]["nearest_m_deg"]  # the buoy of the frames, in its sector
+        assert sim.state == "ok" and "simulated autopilot" in sim.reason and "not a real vehicle" in sim.reason
+        assert sim.counters["timesync_answered"] >= 1 and sim.counters["commands_answered"] >= 2
+        assert sim.extra["attitude_hz"] == sim.extra["global_position_int_hz"] == 5.0  # as the bridge asked
+        nearest_m, nearest_deg = sim.extra["nearest_m_deg"]  # the buoy of the frames, in its sector
         assert nearest_m == pytest.approx(OBSTACLE_RANGE, rel=0.05)
         assert nearest_deg == pytest.approx(OBSTACLE_BEARING, abs=2 * 90.0 / 72)
 
@@ -92,9 +94,9 @@ def test_a_port_another_program_holds_is_reported_not_shared(tmp_path: Path) -> 
         port = holder.getsockname()[1]
         supervisor = start(tmp_path, f"udpout:127.0.0.1:{port}", names=("sim_autopilot",))
         try:
-            sim = wait_until(lambda: health_of(supervisor, "sim_autopilot").get("state") == "degraded"
-                             and health_of(supervisor, "sim_autopilot"), 60, "the simulated autopilot degraded")
-            assert f"udpin:127.0.0.1:{port} is taken by another program" in sim["reason"]
+            sim = wait_until(lambda: (record := health_of(supervisor, "sim_autopilot")) is not None
+                             and record.state == "degraded" and record, 60, "the simulated autopilot degraded")
+            assert f"udpin:127.0.0.1:{port} is taken by another program" in sim.reason
         finally:
             supervisor.stop()
             unlink_instance(supervisor.instance)

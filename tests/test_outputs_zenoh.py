@@ -23,6 +23,7 @@ import zenoh
 from helpers import free_port, running_publisher, specs, subscriber_session, wait_until
 
 from edge_runtime import topics
+from edge_runtime.interfaces.health import HealthRecord
 from edge_runtime.interfaces.pose import PoseRecord
 from edge_runtime.interfaces.messages import (
     DetectionsMsg, TimeStamp, VesselPose, decode_detections, decode_grid, decode_info, decode_status,
@@ -145,25 +146,24 @@ def test_detections_go_out_with_the_vessel_pose_and_latitude_longitude(model_pat
 
 def test_status_folds_component_health_into_one_verdict() -> None:
     table = specs("sensors", "perception", "publisher", "mavlink")
-    ok = {"state": "ok", "reason": "", "pid": 1, "age_s": 0.1, "counters": {"dropped_camera": 2, "skipped_camera": 0},
-          "rates_hz": {},
-          "latency_ms": {"inference": {"p50": 30.0, "p99": 40.0}}, "cpu_percent": 50.0, "rss_mb": 100.0}
+    ok = HealthRecord("component", "ok", "", 1, counters={"dropped_camera": 2, "skipped_camera": 0},
+                      latency_ms={"inference": {"p50": 30.0, "p99": 40.0}}, cpu_percent=50.0, rss_mb=100.0, age_s=0.1)
     fresh = DetectionsMsg(0, TimeStamp(0, 0), 0, [], {}, ["radar_lost"], [])
-    records = {"sensors": dict(ok), "perception": dict(ok), "publisher": dict(ok)}
+    records = {"sensors": ok, "perception": ok, "publisher": ok}
     status = build_status(1, "v", records, table, fresh, 0.2)
     assert status.health == "degraded" and status.degraded == ["radar_lost"]
     assert status.lost == {"sensors.dropped_camera": 2, "perception.dropped_camera": 2, "publisher.dropped_camera": 2}
     assert status.skipped == {}  # zero counts are left out
-    records["perception"] = {**ok, "counters": {"skipped_camera": 30}}
+    records["perception"] = replace(ok, counters={"skipped_camera": 30})
     assert build_status(1, "v", records, table, fresh, 0.2).skipped == {"perception.skipped_camera": 30}
     assert build_status(1, "v", records, table, DetectionsMsg(0, TimeStamp(0, 0), 0, [1], {}, [], []), 0.2).health == "ok"
-    records["perception"] = {**ok, "state": "failed", "reason": "no heartbeat for 6.0 s"}
+    records["perception"] = replace(ok, state="failed", reason="no heartbeat for 6.0 s")
     failed = build_status(2, "v", records, table, fresh, 7.0)
     assert failed.health == "failed"
     assert "perception: failed (no heartbeat for 6.0 s)" in failed.degraded
     assert "perception: no output for 7.0 s" in failed.degraded
-    records["perception"] = dict(ok)
-    records["mavlink"] = {**ok, "state": "failed", "reason": "serial port gone"}  # not critical
+    records["perception"] = ok
+    records["mavlink"] = replace(ok, state="failed", reason="serial port gone")  # not critical
     assert build_status(3, "v", records, table, None, None).health == "degraded"
     assert json.loads(json.dumps(read_health("nobody", ["x"]))) == {"x": None}
 

@@ -43,7 +43,7 @@ def test_a_model_contradicting_the_config_is_refused(model_path: Path) -> None:
         with pytest.raises(ModelMismatch, match="input_height is 320 but the model"):
             perception_process.main(config, instance, "perception")
         record = read_health(instance, ["perception"])["perception"]
-        assert record["state"] == "failed" and "input_height is 320" in record["reason"]
+        assert record.state == "failed" and "input_height is 320" in record.reason
     finally:
         unlink_instance(instance)
 
@@ -129,8 +129,8 @@ def test_radar_lost_and_camera_lost_keep_perception_going(model_path: Path) -> N
         assert counts["free"] == 0 and counts["occupied"] > 0  # radar returns above water marked, no water claimed
         assert (lost_camera.grid.cells == OCCUPIED).sum() < 0.05 * lost_camera.grid.cells.size
         record = wait_until(lambda: (r := read_health(instance, ["perception"])["perception"]) and
-                            "camera_lost" in r["reason"] and r, 5, "perception health naming camera_lost")
-        assert record["state"] == "degraded" and record["rates_hz"].get("frames", 0) > 0
+                            "camera_lost" in r.reason and r, 5, "perception health naming camera_lost")
+        assert record.state == "degraded" and record.rates_hz.get("frames", 0) > 0
 
         recovered = _run_until(drivers, output, True, True, lambda f: not f.detections.degraded, 30, "recovery")
         assert recovered.detections.camera_seq >= 0 and recovered.detections.radar_seqs

@@ -9,6 +9,7 @@ import onnx
 import pytest
 
 from edge_runtime.config import BUNDLED_MODEL, load_config
+from edge_runtime.interfaces.health import HealthRecord
 from edge_runtime.precision import choose_precision, cpu_flags, cpu_kind, model_pair
 
 BUNDLED_INT8 = BUNDLED_MODEL.with_name(BUNDLED_MODEL.stem + ".int8.onnx")
@@ -97,7 +98,7 @@ def test_info_and_status_say_which_file_and_why() -> None:
     chosen = choose_precision("auto", BUNDLED_MODEL).describe()
     info = runtime_info(config)
     assert info.model["chosen"] == chosen and info.model["precision"] == chosen["precision"]
-    record = {"state": "ok", "reason": "", "pid": 1, "age_s": 0.1, "extra": {"model": chosen}}
+    record = HealthRecord("perception", "ok", "", 1, extra={"model": chosen}, age_s=0.1)
     status = build_status(0, "v", {"perception": record}, [], None, None)
     assert status.model == chosen
     assert build_status(0, "v", {"perception": None}, [], None, None).model == {}

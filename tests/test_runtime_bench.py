@@ -8,10 +8,11 @@ import pytest
 
 from edge_runtime.bench.pipeline import Arrivals, isolated, summarise
 from edge_runtime.config import config_from_toml
+from edge_runtime.interfaces.health import HealthRecord
 
 
-def health(name: str, counters: dict, latency: dict | None = None) -> dict:
-    return {"name": name, "counters": counters, "latency_ms": latency or {}}
+def health(name: str, counters: dict, latency: dict | None = None) -> HealthRecord:
+    return HealthRecord(name, "ok", counters=counters, latency_ms=latency or {})
 
 
 def test_summary_against_the_targets() -> None:

@@ -119,8 +119,8 @@ def test_a_killed_process_is_restarted_with_backoff(caplog: pytest.LogCaptureFix
             record = wait_until(lambda: camera.latest(seq_before), 30, supervisor.poll)
             assert record.stamp.seq > seq_before and decode_camera(record.payload).image.shape == (54, 96, 3)
         status = read_health(instance, ["supervisor"])["supervisor"]
-        assert status["counters"]["restarts"] == 2
-        assert status["extra"]["processes"]["sensors"]["last_exit"] == "killed by signal SIGKILL"
+        assert status.counters["restarts"] == 2
+        assert status.extra["processes"]["sensors"]["last_exit"] == "killed by signal SIGKILL"
         camera.close()
     finally:
         supervisor.stop()
@@ -179,7 +179,7 @@ def test_a_starting_process_may_be_silent_for_the_startup_timeout(caplog: pytest
         assert f"silent (pid {silent}) missed heartbeat: no health record for" in caplog.text
         assert "(state starting)" in caplog.text
         slow = supervisor.processes()["slow"]
-        assert slow["restarts"] == 0 and read_health(instance, ["slow"], supervisor.config.supervisor)["slow"]["state"] == "ok"
+        assert slow["restarts"] == 0 and read_health(instance, ["slow"], supervisor.config.supervisor)["slow"].state == "ok"
     finally:
         supervisor.stop()
 
@@ -205,11 +205,11 @@ def test_sigterm_or_sigint_stops_everything_within_5_s(signum: int) -> None:
     try:
         def both_ok() -> dict | None:
             health = read_health(instance, ["sensors", "stubborn", "supervisor"])
-            ok = all(h is not None and h["state"] == "ok" for h in health.values())
+            ok = all(h is not None and h.state == "ok" for h in health.values())
             return health if ok else None
 
         health = wait_until(both_ok, 60)
-        pids = [health["sensors"]["pid"], health["stubborn"]["pid"]]
+        pids = [health["sensors"].pid, health["stubborn"].pid]
         assert list(SHM_DIR.glob(f"usv-{instance}-*"))
         started = time.monotonic()
         runtime.send_signal(signum)
@@ -235,11 +235,11 @@ def test_children_stop_when_the_supervisor_dies() -> None:
         "helpers.SENSORS, ProcessSpec", "helpers.SENSORS]  # ").replace("helpers.always)]", "")
     runtime = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        health = wait_until(lambda: (read_health(instance, ["sensors"])["sensors"] or {}).get("state") == "ok"
-                            and read_health(instance, ["sensors"])["sensors"], 60)
+        health = wait_until(lambda: (record := read_health(instance, ["sensors"])["sensors"]) is not None
+                            and record.state == "ok" and record, 60)
         runtime.kill()
         runtime.wait(10)
-        wait_until(lambda: not pid_alive(health["pid"]), 5)
+        wait_until(lambda: not pid_alive(health.pid), 5)
     finally:
         if runtime.poll() is None:
             runtime.kill()

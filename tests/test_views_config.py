@@ -65,10 +65,10 @@ def test_the_recorder_process_reports_a_folder_it_cannot_write_as_degraded(tmp_p
         def degraded() -> dict | None:
             supervisor.poll()
             record = read_health(instance, ["recorder"])["recorder"]
-            return record if record and record["state"] == "degraded" else None
+            return record if record and record.state == "degraded" else None
 
         record = wait_until(degraded, 90, "the recorder saying it cannot record")
-        assert record["reason"].startswith(f"cannot write in {out}")
+        assert record.reason.startswith(f"cannot write in {out}")
         assert supervisor.processes()["recorder"]["restarts"] == 0
         pid = supervisor.processes()["recorder"]["pid"]  # it runs behind perception when the CPU is short
         assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS)

@@ -24,8 +24,8 @@ def _watch(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 def serving(pub: RunningPublisher) -> None:
     """Wait for the publisher's session: its health turns ok once zenoh is open."""
-    wait_until(lambda: (read_health(pub.instance, ["publisher"])["publisher"] or {}).get("state") == "ok", 60,
-               "the publisher to serve")
+    wait_until(lambda: (record := read_health(pub.instance, ["publisher"])["publisher"]) is not None
+               and record.state == "ok", 60, "the publisher to serve")
 
 
 def test_watch_shows_rates_detections_grid_health_and_info(model_path: Path) -> None:

@@ -31,12 +31,15 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
 
 from edge_runtime.config import COMBINED_DRIVERS, RuntimeConfig
+
+if TYPE_CHECKING:  # type hints only: the runtime is imported lazily, in measure()
+    from edge_runtime.interfaces.health import HealthRecord
 
 SENSOR_STAND_INS = ("sensors",)  # sim/replay: the synthetic or recorded world, not a device driver
 FIRST_OUTPUT_TIMEOUT_S = 120.0
@@ -168,21 +171,24 @@ def measure(config: RuntimeConfig, duration_s: float, progress: bool = True,
                      restarts)
 
 
-def _counter_delta(start: dict, end: dict, name: str, prefix: str) -> int:
-    def total(records: dict) -> int:
-        record = records.get(name) or {}
-        return sum(v for k, v in record.get("counters", {}).items() if k.startswith(prefix))
+def _counter_delta(start: dict[str, HealthRecord | None], end: dict[str, HealthRecord | None], name: str,
+                   prefix: str) -> int:
+    def total(records: dict[str, HealthRecord | None]) -> int:
+        record = records.get(name)
+        return sum(v for k, v in record.counters.items() if k.startswith(prefix)) if record is not None else 0
 
     return total(end) - total(start)
 
 
 def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed: float, cpu: dict,
-              rss_start: dict, rss_end: dict, health_start: dict, health_end: dict, restarts: dict) -> dict:
+              rss_start: dict, rss_end: dict, health_start: dict[str, HealthRecord | None],
+              health_end: dict[str, HealthRecord | None], restarts: dict) -> dict:
     latency = np.array(arrivals.latency_ms)
     seqs = np.array(arrivals.seqs)
     received = len(latency)
     missed_messages = int(np.sum(np.diff(seqs) - 1)) if received > 1 else 0
-    perception = health_end.get("perception") or {}
+    perception = health_end.get("perception")
+    perception_stages_ms = perception.latency_ms if perception is not None else {}
     inference = np.array(arrivals.inference_ms)
     perceived = np.array(arrivals.perceived_ms)
     inference_p50 = _median(inference)  # over the same messages as the latency
@@ -236,7 +242,7 @@ def summarise(config: RuntimeConfig, metadata: Any, arrivals: Arrivals, elapsed:
                        "capture_to_perceived_p50": _round(_median(perceived)),
                        "perceived_to_arrival_p50": _round(_median(latency - perceived)),
                        "stages_p50": {
-                           stage: values["p50"] for stage, values in perception.get("latency_ms", {}).items()}},
+                           stage: values["p50"] for stage, values in perception_stages_ms.items()}},
         "drops": drops,
         "processes": processes,
         "cpu_percent": {"processes_besides_perception_and_stand_ins": round(others_cpu, 1),

@@ -18,7 +18,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
 
 import cv2
 import numpy as np
@@ -27,6 +26,7 @@ import zenoh
 from edge_runtime import __version__
 from edge_runtime import topics
 from edge_runtime.config import RuntimeConfig, as_dict
+from edge_runtime.interfaces.health import HealthRecord
 from edge_runtime.interfaces.records import RecordError, decode_camera
 from edge_runtime.interfaces.messages import (
     ComponentStatus,
@@ -47,7 +47,7 @@ from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.outputs.zenoh_session import open_session
 from edge_runtime.precision import choose_precision
 from edge_runtime.runtime import streams
-from edge_runtime.runtime.health import HealthReporter, read_health, with_process_table
+from edge_runtime.runtime.health import HealthReporter, process_table, read_health, with_process_table
 from edge_runtime.runtime.lifecycle import stop_requested
 from edge_runtime.runtime.logs import RateLimitedLog
 from edge_runtime.runtime.processes import ProcessSpec, enabled_processes
@@ -67,20 +67,18 @@ SOURCE_LETTER = {"radar": "r", "water_plane": "w", "none": "?"}
 # --------------------------------------------------------------------------- status
 
 
-def component_status(record: dict[str, Any] | None) -> ComponentStatus:
+def component_status(record: HealthRecord | None) -> ComponentStatus:
     """One health record (``read_health``) as a ``ComponentStatus``; None = never reported."""
     if record is None:
         return ComponentStatus("starting", "no health record yet", None, None)
-    latency = {stage: {k: float(v) for k, v in values.items()} for stage, values in record.get("latency_ms", {}).items()}
     return ComponentStatus(
-        state=record.get("state", "failed"), reason=record.get("reason", ""), pid=record.get("pid"),
-        alive_age_s=record.get("age_s"), rates_hz=dict(record.get("rates_hz", {})), latency_ms=latency,
-        counters={k: int(v) for k, v in record.get("counters", {}).items()},
-        cpu_percent=record.get("cpu_percent"), rss_mb=record.get("rss_mb"),
+        state=record.state, reason=record.reason, pid=record.pid, alive_age_s=record.age_s,
+        rates_hz=dict(record.rates_hz), latency_ms={stage: dict(values) for stage, values in record.latency_ms.items()},
+        counters=dict(record.counters), cpu_percent=record.cpu_percent, rss_mb=record.rss_mb,
     )
 
 
-def build_status(seq: int, vessel: str, records: dict[str, dict | None], specs: list[ProcessSpec],
+def build_status(seq: int, vessel: str, records: dict[str, HealthRecord | None], specs: list[ProcessSpec],
                  latest: DetectionsMsg | None, perception_age_s: float | None) -> StatusMsg:
     """Fold the components' health into one verdict: "failed" when a critical component failed,
     "degraded" when anything else is not right (a component down or still starting, a lost
@@ -98,7 +96,8 @@ def build_status(seq: int, vessel: str, records: dict[str, dict | None], specs: 
         reasons.append(f"perception: no output for {perception_age_s:.1f} s")
     health = "failed" if failed_critical else ("degraded" if reasons else "ok")
     skipped, lost = frame_gaps({n: c.counters for n, c in components.items()})
-    model = ((records.get("perception") or {}).get("extra") or {}).get("model", {})
+    perception = records.get("perception")
+    model = perception.extra.get("model", {}) if perception is not None else {}
     return StatusMsg(seq, TimeStamp(time.monotonic_ns(), time.time_ns()), vessel, health, reasons, components,
                      skipped=skipped, lost=lost, model=dict(model))
 
@@ -251,7 +250,7 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
             supervisor = supervisor or read_health(instance, [SUPERVISOR], config.supervisor)[SUPERVISOR]
             published_down = down_processes(supervisor)
             if supervisor is not None:  # absent when a process runs on its own (tests, debugging)
-                records = with_process_table(records, supervisor.get("extra", {}).get("processes", {}))
+                records = with_process_table(records, process_table(supervisor))
                 records[SUPERVISOR] = supervisor
             age = None if latest_ns is None else (time.monotonic_ns() - latest_ns) / 1e9
             outputs.put("status", encode_status(build_status(status_seq, config.vessel.name, records, specs,
@@ -260,10 +259,9 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
             health.tick("status")
 
 
-def down_processes(supervisor: dict | None) -> frozenset[str]:
+def down_processes(supervisor: HealthRecord | None) -> frozenset[str]:
     """The processes the supervisor's record says are not running."""
-    processes = (supervisor or {}).get("extra", {}).get("processes", {})
-    return frozenset(name for name, process in processes.items() if not process.get("running"))
+    return frozenset(name for name, process in process_table(supervisor).items() if not process.get("running"))
 
 
 def _preview(camera: LatestRing | None, latest: DetectionsMsg, width: int, health: HealthReporter) -> bytes | None:

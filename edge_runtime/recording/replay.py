@@ -144,8 +144,8 @@ def replay(path: Path, config_path: Path | None, model: Path | None, rate_hz: fl
         supervisor.start()
         while time.monotonic() < deadline:
             supervisor.poll()
-            sensors = read_health(instance, ["sensors"]).get("sensors") or {}
-            finished = "end of the recording" in sensors.get("reason", "")
+            sensors = read_health(instance, ["sensors"])["sensors"]
+            finished = sensors is not None and "end of the recording" in sensors.reason
             if finished and time.monotonic() - collected.last > SETTLE_S:
                 break
             time.sleep(0.2)

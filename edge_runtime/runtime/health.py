@@ -10,7 +10,7 @@ Record: name, pid, state (starting|ok|degraded|failed), reason, alive_mono_ns, c
 rates_hz, latency_ms ({stage: {p50, p99}}), cpu_percent, rss_mb, and an ``extra`` table a process
 may fill (the supervisor puts its process table there). ``read_health`` decodes each strictly (a
 malformed record is refused with the field named, and logged) and adds ``age_s`` (seconds since
-the last beat); it hands the records on as plain tables.
+the last beat); readers get the ``HealthRecord`` itself.
 """
 
 from __future__ import annotations
@@ -197,39 +197,45 @@ class HealthReporter:
         self._ring.close()
 
 
-def silence_limit_s(record: dict, timeouts: SupervisorConfig) -> float:
+def silence_limit_s(record: HealthRecord, timeouts: SupervisorConfig) -> float:
     """How long a process may go without a health record: the startup timeout while it still says
     ``starting`` (loading a model, compiling it for OpenVINO, takes seconds), the heartbeat timeout after."""
-    return timeouts.startup_timeout_s if record.get("state") == "starting" else timeouts.heartbeat_timeout_s
+    return timeouts.startup_timeout_s if record.state == "starting" else timeouts.heartbeat_timeout_s
 
 
-def read_health(instance: str, names: Iterable[str], timeouts: SupervisorConfig | None = None) -> dict[str, dict | None]:
-    """Each process's latest health record (None: it never published, or its ring is unreadable).
+def read_health(instance: str, names: Iterable[str],
+                timeouts: SupervisorConfig | None = None) -> dict[str, HealthRecord | None]:
+    """Each process's latest health record, with ``age_s`` set (None: it never published, its ring
+    is unreadable, or its record was refused).
 
     With ``timeouts``, a record older than its ``silence_limit_s`` is reported with state ``failed``
     and a reason saying how long the process has been silent (it is dead or stuck).
     """
-    result: dict[str, dict | None] = {}
+    result: dict[str, HealthRecord | None] = {}
     now_ns = time.monotonic_ns()
     for name in names:
         with RingReader(health_ring(instance, name)) as reader:
             ring = reader.ring()
-            record = ring.latest() if ring is not None else None
-        if ring is None:
-            result[name] = None
-            continue
-        health = _decode(name, record.payload) if record is not None else None
+            latest = ring.latest() if ring is not None else None
+        health = _decode(name, latest.payload) if latest is not None else None
         if health is not None:
-            health["age_s"] = round((now_ns - int(health.get("alive_mono_ns", 0))) / 1e9, 3)
-            if timeouts is not None and health["age_s"] > silence_limit_s(health, timeouts):
-                health["reason"] = (f"no heartbeat for {health['age_s']:.1f} s (last state {health.get('state')}"
-                                    + (f": {health['reason']}" if health.get("reason") else "") + ")")
-                health["state"] = "failed"
+            health = dataclasses.replace(health, age_s=round((now_ns - health.alive_mono_ns) / 1e9, 3))
+            if timeouts is not None and health.age_s > silence_limit_s(health, timeouts):
+                reason = (f"no heartbeat for {health.age_s:.1f} s (last state {health.state}"
+                          + (f": {health.reason}" if health.reason else "") + ")")
+                health = dataclasses.replace(health, state="failed", reason=reason)
         result[name] = health
     return result
 
 
-def with_process_table(records: dict[str, dict | None], processes: dict[str, dict]) -> dict[str, dict | None]:
+def process_table(supervisor: HealthRecord | None) -> dict[str, dict]:
+    """The supervisor's process table from its health record (empty when there is no record, or
+    when its ``extra`` was left out for being too large)."""
+    return supervisor.extra.get("processes", {}) if supervisor is not None else {}
+
+
+def with_process_table(records: dict[str, HealthRecord | None],
+                       processes: dict[str, dict]) -> dict[str, HealthRecord | None]:
     """The records corrected by what the supervisor knows (its ``processes()`` table): a process it
     saw die is ``failed`` from that moment (its last record, written while it was alive, says
     nothing about now), and a record left by an earlier pid of a restarted process is not the new
@@ -241,17 +247,19 @@ def with_process_table(records: dict[str, dict | None], processes: dict[str, dic
         record = corrected[name]
         if not process.get("running"):
             why = process.get("last_exit") or "not running"
-            corrected[name] = {**(record or {}), "name": name, "state": "failed", "pid": None, "rates_hz": {},
-                               "reason": f"down ({why}); {process.get('restarts', 0)} restarts so far"}
-        elif record is not None and process.get("pid") is not None and record.get("pid") != process["pid"]:
-            corrected[name] = {**record, "state": "starting", "pid": process["pid"],
-                               "reason": f"restarted as pid {process['pid']}, no health record from it yet"}
+            reason = f"down ({why}); {process.get('restarts', 0)} restarts so far"
+            corrected[name] = dataclasses.replace(record or HealthRecord(name, "failed"), name=name, state="failed",
+                                                  pid=None, rates_hz={}, reason=reason)
+        elif record is not None and process.get("pid") is not None and record.pid != process["pid"]:
+            corrected[name] = dataclasses.replace(
+                record, state="starting", pid=process["pid"],
+                reason=f"restarted as pid {process['pid']}, no health record from it yet")
     return corrected
 
 
-def _decode(name: str, payload: bytes) -> dict | None:
+def _decode(name: str, payload: bytes) -> HealthRecord | None:
     try:
-        return dataclasses.asdict(decode_health(payload))
+        return decode_health(payload)
     except MessageError as error:
         _bad_records.warning("health record of %s refused: %s", name, error, key=name)
         return None

@@ -146,11 +146,11 @@ class Supervisor:
         records = read_health(self.instance, [c.spec.name for c in running])
         timeouts = self.config.supervisor
         for child in running:
-            record = records.get(child.spec.name)
-            mine = record is not None and record.get("pid") == child.process.pid
+            record = records[child.spec.name]
+            mine = record is not None and record.pid == child.process.pid
             child.beating = child.beating or mine
-            if mine and record["age_s"] > silence_limit_s(record, timeouts):
-                reason = f"missed heartbeat: no health record for {record['age_s']:.1f} s (state {record.get('state')})"
+            if mine and record.age_s > silence_limit_s(record, timeouts):
+                reason = f"missed heartbeat: no health record for {record.age_s:.1f} s (state {record.state})"
             elif not child.beating and now - child.started_at > timeouts.startup_timeout_s:
                 reason = f"missed heartbeat: none within {timeouts.startup_timeout_s:g} s of start"
             else:
@@ -280,15 +280,16 @@ class Supervisor:
         critical = [c for c in self.children.values() if c.spec.critical]
         names = {c.spec.name for c in critical} | {OUTPUT[0]}
         records = read_health(self.instance, sorted(names), self.config.supervisor)
-        output = records.get(OUTPUT[0]) or {}
-        producing = output.get("rates_hz", {}).get(OUTPUT[1], 0) > 0
+        output = records[OUTPUT[0]]
+        rate_hz = output.rates_hz.get(OUTPUT[1], 0) if output is not None else 0
+        producing = rate_hz > 0
         problems = [c.spec.name for c in critical
-                    if not (c.running and c.beating and records.get(c.spec.name)
-                            and records[c.spec.name].get("state") != "failed")]
+                    if not (c.running and c.beating and (record := records[c.spec.name]) is not None
+                            and record.state != "failed")]
         if producing:
             notifier.ready()
         notifier.watchdog(producing and not problems)
-        notifier.status(f"{OUTPUT[1]} {output.get('rates_hz', {}).get(OUTPUT[1], 0):g} Hz"
+        notifier.status(f"{OUTPUT[1]} {rate_hz:g} Hz"
                         + (f"; not ok: {', '.join(problems)}" if problems else "")
                         + ("" if producing else "; no perception output"))
 
