@@ -20,6 +20,7 @@ from edge_runtime.waterscenes.schema import RadarPoints
 SECTIONS = {
     "sim": ("camera", '[camera]\ndriver = "sim"\n'),
     "replay": ("camera", '[camera]\ndriver = "replay"\n[radar]\ndriver = "replay"\n[camera.replay]\npath = "/x"\n'),
+    "mcap": ("camera", '[camera]\ndriver = "mcap"\n[radar]\ndriver = "mcap"\n[camera.mcap]\npath = "/x.mcap"\n'),
     "opencv": ("camera", '[camera]\ndriver = "opencv"\n[radar]\ndriver = "none"\n'),
     "radar_csv": ("radar", '[camera]\ndriver = "opencv"\n[radar]\ndriver = "radar_csv"\n[radar.radar_csv]\npath = "/x"\n'),
     "ti_mmwave": ("radar", '[camera]\ndriver = "opencv"\n[radar]\ndriver = "ti_mmwave"\n'),
