@@ -44,7 +44,7 @@ run: install-runtime
 	$(VENV)/bin/usv-edge run
 
 test: install-all $(VENV)/.system-deps $(VENV)/.browser-deps
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=20
 
 # The installable package (runtime and training, no dependencies inside) for `pip install dist/...whl`
 # or deploy/install.sh; pip fetches the build backend (setuptools) from the package index.
