@@ -42,7 +42,7 @@ from edge_runtime.interfaces.messages import (
     plain,
     split_perception,
 )
-from edge_runtime.interfaces.pose import VesselPoseReader, georeference_detections
+from edge_runtime.interfaces.pose import PoseRecord, VesselPoseReader, georeference_detections
 from edge_runtime.model_metadata import ModelMetadata
 from edge_runtime.outputs.zenoh_session import open_session
 from edge_runtime.precision import choose_precision
@@ -62,6 +62,21 @@ PERCEPTION_STALE_S = 2.0  # no perception record for this long: status says so
 DOWN_CHECK_S = 0.1  # how often the supervisor's list of down processes is looked at between status messages
 JPEG_QUALITY = 80
 SOURCE_LETTER = {"radar": "r", "water_plane": "w", "none": "?"}
+
+
+# --------------------------------------------------------------------------- detections and grid
+
+
+def perception_messages(payload: bytes | memoryview, pose: PoseRecord | None,
+                        now_ns: int) -> tuple[DetectionsMsg, dict[str, bytes]]:
+    """One ``perception`` ring record as what the publisher puts on zenoh, by topic suffix: the
+    detections with the pose placed (``now_ns`` on our monotonic clock decides whether ``pose`` is
+    still fresh) and the grid part unchanged; and the decoded detections (preview, status).
+    A record that cannot be split or decoded raises ``MessageError`` and publishes nothing."""
+    detections_part, grid_part = split_perception(payload)
+    detections = decode_detections(detections_part)
+    return detections, {"detections": georeference_detections(detections_part, pose, now_ns),
+                        "drivable_grid": grid_part}
 
 
 # --------------------------------------------------------------------------- status
@@ -220,15 +235,14 @@ def _loop(config: RuntimeConfig, instance: str, health: HealthReporter, outputs:
             last_seq = record.stamp.seq
             health.count("dropped_perception", drops.observe(record.stamp.seq))
             try:
-                detections_part, grid_part = split_perception(record.payload)
-                latest, latest_ns = decode_detections(detections_part), time.monotonic_ns()
+                latest_ns = time.monotonic_ns()
+                latest, messages = perception_messages(record.payload, poses.latest(), latest_ns)
             except MessageError as error:
                 health.count("bad_perception_records")
                 per_record_log.warning("publisher: skipped perception record %d: %s", record.stamp.seq, error)
             else:
-                outputs.put("detections", georeference_detections(detections_part, poses.latest(),
-                                                                  time.monotonic_ns()))
-                outputs.put("drivable_grid", grid_part)
+                for suffix, payload in messages.items():
+                    outputs.put(suffix, payload)
                 health.tick("detections")
         outputs.answer_queries(info)
         now = time.monotonic()

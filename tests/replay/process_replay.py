@@ -1,5 +1,6 @@
-"""Process replay, as openpilot does it, for two processes: perception (this module) and the MAVLink
-bridge's obstacle feed (mavlink_feed_replay.py, whose inputs are the perception references below).
+"""Process replay, as openpilot does it, for three processes: perception (this module), the MAVLink
+bridge's obstacle feed (mavlink_feed_replay.py) and the zenoh publisher's detections and grid
+(publisher_replay.py); the inputs of the last two are the perception references below.
 
 Perception: the inputs perception read from its streams during a short run of the embedded default
 configuration (the sim world, the bundled model) are kept in tests/data/replay/perception/; the
@@ -7,7 +8,7 @@ process logic (``Pipeline.camera_frame``, what the perception loop calls per cam
 alone on them, and what it produced is compared with the stored reference outputs under the
 tolerances below. A change that alters the outputs fails the test until the references are
 regenerated on purpose: ``python tests/replay/update_refs.py`` (which
-then redoes the feed's references on the new ones).
+then redoes the feed's and the publisher's references on the new ones).
 
 Inputs (``inputs.npz``): per camera frame, the camera record exactly as it was in the ring and the
 radar records perception read beside it (``recent(radar_frames + 4)``), as raw ring payloads with
@@ -113,7 +114,8 @@ def save_refs(outputs: list[tuple[DetectionsMsg, GridMsg]]) -> None:
 def published_payloads(config: RuntimeConfig | None = None) -> list[bytes]:
     """The perception ring records of the reference outputs: what perception published for each frame
     (the grid's extent is the configuration's, ``latency_ms`` the ignored field left empty). They are
-    the recorded inputs of the processes that read perception (mavlink_feed_replay.py)."""
+    the recorded inputs of the processes that read perception (mavlink_feed_replay.py,
+    publisher_replay.py)."""
     config = config or replay_config()
     spec = GridSpec(config.grid.cell_m, config.grid.ahead_m, config.grid.side_m)
     frames = json.loads(REFS.read_text())["frames"]

@@ -1,8 +1,9 @@
 """Regenerate the process replay references, on purpose, after a change that is meant to alter a
 replayed process's outputs: ``python tests/replay/update_refs.py`` (then look at the diff of the
-refs.json files). It replays perception on its recorded inputs, then the MAVLink obstacle feed on
-perception's new references (the feed's inputs); ``--only mavlink_feed`` redoes the feed's alone,
-after a change to the sector logic or the send rules that leaves perception as it is.
+refs.json files). It replays perception on its recorded inputs, then the MAVLink obstacle feed and
+the zenoh publisher on perception's new references (their inputs); ``--only mavlink_feed`` or
+``--only publisher`` redoes that one's alone, after a change to the sector logic or the send rules,
+or to what the publisher puts on zenoh, that leaves perception as it is.
 
 ``--record`` first records new inputs: it runs the real sensors process of the embedded default
 (the sim world) under the supervisor for a few seconds and keeps, for a handful of camera frames,
@@ -21,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import mavlink_feed_replay
+import publisher_replay
 from process_replay import (INPUTS, Inputs, load_inputs, published_payloads, replay_config, run_perception, save_inputs,
                             save_refs)
 
@@ -71,10 +73,11 @@ def record(frames: int = FRAMES) -> Inputs:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--record", action="store_true", help="record new inputs from the sim world first")
-    parser.add_argument("--only", choices=("perception", "mavlink_feed"),
-                        help="regenerate one process's references (default: perception, then the feed on them)")
+    parser.add_argument("--only", choices=("perception", "mavlink_feed", "publisher"),
+                        help="regenerate one process's references (default: perception, then the feed and the "
+                             "publisher on them)")
     args = parser.parse_args()
-    if args.only != "mavlink_feed":
+    if args.only in (None, "perception"):
         if args.record or not INPUTS.exists():
             save_inputs(record())
             print(f"{INPUTS}: {INPUTS.stat().st_size / 1e6:.2f} MB")
@@ -82,13 +85,20 @@ def main() -> None:
         save_refs(outputs)
         for i, (message, grid) in enumerate(outputs):
             print(f"frame {i}: {len(message.detections)} detections, degraded {message.degraded}, grid {grid.counts()}")
-    if args.only != "perception":
+    if args.only in (None, "mavlink_feed"):
         sent = mavlink_feed_replay.run_feed(published_payloads())
         mavlink_feed_replay.save_refs(sent)
         for i, frame in enumerate(sent["frames"]):
             fresh = frame["fresh_unsynced"]["distances"]
             print(f"feed frame {i}: {sum(d < 65535 for d in fresh)} of {len(fresh)} sectors observed, "
                   f"sent at {[clock for clock, message in frame.items() if message]}")
+    if args.only in (None, "publisher"):
+        published = publisher_replay.run_publisher(published_payloads())
+        publisher_replay.save_refs(published)
+        for i, frame in enumerate(published):
+            placed = sum(d["lat"] is not None for d in frame["pose_at_limit"]["detections"]["detections"])
+            print(f"publisher frame {i}: {len(frame['no_pose']['detections']['detections'])} detections, "
+                  f"{placed} placed by the pose, grid {frame['no_pose']['drivable_grid']['counts']}")
 
 
 if __name__ == "__main__":
