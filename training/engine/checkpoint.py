@@ -33,8 +33,6 @@ from edge_runtime.preprocess.revp import RevpConfig
 from training.engine.config import ConfigError, ExperimentConfig
 
 CHECKPOINT_VERSION = 1
-REQUIRED_KEYS = ("model", "ema", "optimizer", "scheduler", "scaler", "weighting", "rng", "epoch", "step", "metrics",
-                 "best_metric", "config")
 
 
 class CheckpointError(ValueError):
@@ -90,6 +88,11 @@ class Checkpoint:
         except ConfigError as error:
             raise CheckpointError(str(error)) from None
         return cls(**{**data, "config": config, "version": CHECKPOINT_VERSION})
+
+
+# The fields without a default: every checkpoint, of any version, holds them.
+REQUIRED_KEYS = tuple(f.name for f in dataclasses.fields(Checkpoint)
+                      if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
 
 
 def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
