@@ -205,7 +205,7 @@ class ObstacleFeed:
         self._pending_text = self.state.statustext()
 
     def step(self, now: float) -> None:
-        self._read_perception(now)
+        self._read_perception()
         self._update_state(now)
         if now >= self.next_obstacle:
             self.next_obstacle += self._period  # on schedule; after a stall, restart from now
@@ -236,7 +236,7 @@ class ObstacleFeed:
 
     # --- perception and state ----------------------------------------------------------------
 
-    def _read_perception(self, now: float) -> None:
+    def _read_perception(self) -> None:
         ring = self._perception.ring()
         record = ring.latest(self._last_seq) if ring is not None else None
         if record is None:
