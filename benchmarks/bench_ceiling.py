@@ -32,15 +32,16 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from edge_runtime.bench.model import _stats as stats  # noqa: E402
 from edge_runtime.config import BUNDLED_MODEL  # noqa: E402
 from edge_runtime.inference import OnnxModel, session_options  # noqa: E402
 from edge_runtime.model_metadata import ModelMetadata  # noqa: E402
+from edge_runtime.precision import model_pair  # noqa: E402
 from training.export.export import quiet_exporter  # noqa: E402
 from training.model import build_model  # noqa: E402
 from training.model.config import PAPER_FAITHFUL  # noqa: E402
 from training.model.summary import count_flops_by_module, summarize  # noqa: E402
 
-BUNDLED_INT8 = BUNDLED_MODEL.with_suffix(".int8.onnx")
 STAGE_STRIDES = (4, 8, 16, 32)
 
 
@@ -114,10 +115,6 @@ def model_flops(metadata: ModelMetadata) -> int:
     return summarize(network, height, width).flops
 
 
-def stats(samples: list[float]) -> dict[str, float]:
-    return {"median": round(float(np.median(samples)), 3), "p90": round(float(np.percentile(samples, 90)), 3)}
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", action="append", type=Path, default=[], metavar="FILE.onnx",
@@ -127,7 +124,7 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--runs", type=int, default=30)
     args = parser.parse_args()
-    paths = args.model or [BUNDLED_MODEL, BUNDLED_INT8]
+    paths = args.model or list(model_pair(BUNDLED_MODEL))
     for path in paths:
         if not path.is_file():
             parser.error(f"{path}: no such model file (export one with `usv-train export`)")
