@@ -12,7 +12,6 @@ chunk (``truncated_files``). At the end ``finished`` is set, or it starts again 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator
