@@ -14,9 +14,6 @@ from edge_runtime.cli_support import add_runtime_endpoint_args, runtime_endpoint
 from edge_runtime.config import DashboardConfig
 
 
-
-
-
 def register(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "foxglove",
