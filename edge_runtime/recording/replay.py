@@ -20,8 +20,10 @@ import cv2
 import numpy as np
 
 from edge_runtime import topics
+from edge_runtime.drivers.mcap import CAMERA_TOPIC
 from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError
 from edge_runtime.recording.reader import Recording
+from edge_runtime.recording.recorder import RAW_TOPICS
 
 SETTLE_S = 3.0  # after the recording ends, outputs still on their way
 EXTRA_S = 90.0  # beyond the recording's own length: start-up, model loading
@@ -68,12 +70,12 @@ class Recorded:
 def load(path: Path) -> tuple[Recording, Recorded]:
     recording = Recording.at(path)
     camera, detections, grids, first = [], {}, {}, None
-    for message in recording.messages({"/camera/image", "/usv/detections", "/usv/drivable_grid"}):
-        if message.topic == "/camera/image":
+    for message in recording.messages({CAMERA_TOPIC, RAW_TOPICS["detections"], RAW_TOPICS["drivable_grid"]}):
+        if message.topic == CAMERA_TOPIC:  # the frames the mcap driver plays, in its order
             camera.append(message.log_time_ns)
             if first is None:
                 first = cv2.imdecode(np.frombuffer(message.decoded.data, np.uint8), cv2.IMREAD_COLOR)
-        elif message.topic == "/usv/detections":
+        elif message.topic == RAW_TOPICS["detections"]:
             detections[message.decoded.stamp.wall_ns] = message.decoded
         else:
             grids[message.decoded.stamp.wall_ns] = message.decoded
