@@ -126,9 +126,9 @@ class AutopilotTracker:
     def problem(self, now: float, signature_rejected: bool) -> str:
         """Why the autopilot side is degraded ("" when it is not). ``signature_rejected``: packets
         failed the signature check since the autopilot was last heard."""
-        silent = self.silent_s(now) > LINK_TIMEOUT_S or not self.heard
-        self.health.extra["autopilot"] = f"{self.name}: {'not heard' if silent else 'heard'}"
-        if self.silent_s(now) > LINK_TIMEOUT_S:
+        timed_out = self.silent_s(now) > LINK_TIMEOUT_S
+        self.health.extra["autopilot"] = f"{self.name}: {'not heard' if timed_out or not self.heard else 'heard'}"
+        if timed_out:
             if signature_rejected:
                 return f"autopilot {self.name} not heard: packets arrive but fail the signature check"
             return f"autopilot {self.name} not heard"
