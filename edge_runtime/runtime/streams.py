@@ -93,7 +93,6 @@ HEALTH = Stream("health-<process>", "health record (JSON)", "HealthReporter.publ
 
 STREAMS: tuple[Stream, ...] = (CAMERA, RADAR, PERCEPTION, VESSEL, HEALTH)
 DATA_STREAMS: tuple[Stream, ...] = tuple(s for s in STREAMS if s is not HEALTH)  # one ring each
-STREAM_BY_NAME: dict[str, Stream] = {s.name: s for s in STREAMS}
 
 
 class StreamError(ValueError):
