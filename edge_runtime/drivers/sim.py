@@ -28,7 +28,7 @@ import time
 
 from edge_runtime.config import CameraConfig
 from edge_runtime.drivers.base import SensorReading
-from edge_runtime.synth.world import LiveScene, SynthConfig, SyntheticWorld
+from edge_runtime.synth.world import LiveScene, SynthConfig, SyntheticWorld, ticks_before
 from edge_runtime.waterscenes.schema import Calibration, RadarPoints
 
 LATE_TOLERANCE_NS = 5_000_000  # later than this past its due time: stamped when it was ready
@@ -66,7 +66,7 @@ class _Ticks:
     def at_or_after(self, seconds: float) -> int:
         """The first tick at or after world second ``seconds``."""
         scene = max(0, math.floor(seconds / self.scene_s))
-        frame = max(0, math.ceil(round((seconds - scene * self.scene_s - self.phase_s) * self.hz, 9)))
+        frame = ticks_before(seconds - scene * self.scene_s, self.phase_s, self.hz)
         return scene * self.per_scene + frame  # a frame past the scene's last is the next scene's first
 
 

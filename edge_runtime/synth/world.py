@@ -205,11 +205,11 @@ class LiveScene:
 
     @property
     def camera_frames(self) -> int:
-        return _ticks_before(self.duration_s, 0.0, self.world.config.camera_hz)
+        return ticks_before(self.duration_s, 0.0, self.world.config.camera_hz)
 
     @property
     def radar_frames(self) -> int:
-        return _ticks_before(self.duration_s, self.radar_time(0), self.world.config.radar_hz)
+        return ticks_before(self.duration_s, self.radar_time(0), self.world.config.radar_hz)
 
     def camera_time(self, k: int) -> float:
         return k / self.world.config.camera_hz
@@ -226,6 +226,7 @@ class LiveScene:
         return self.world._radar(self.key, self.scene, self.conditions, j, self.t0)
 
 
-def _ticks_before(duration_s: float, phase_s: float, hz: float) -> int:
-    """How many of the times ``phase_s + n / hz`` (n = 0, 1, ...) fall before ``duration_s``."""
+def ticks_before(duration_s: float, phase_s: float, hz: float) -> int:
+    """How many of the times ``phase_s + n / hz`` (n = 0, 1, ...) fall before ``duration_s``: also
+    the index of the first at or after it (the rounding keeps a time that lies on a tick on it)."""
     return max(0, math.ceil(round((duration_s - phase_s) * hz, 9)))
