@@ -22,6 +22,7 @@ import numpy as np
 from edge_runtime import topics
 from edge_runtime.drivers.mcap import CAMERA_TOPIC
 from edge_runtime.interfaces.messages import DetectionsMsg, GridMsg, MessageError
+from edge_runtime.postprocess.nms import iou_one_to_many
 from edge_runtime.recording.reader import Recording
 from edge_runtime.recording.recorder import RAW_TOPICS
 
@@ -29,19 +30,15 @@ SETTLE_S = 3.0  # after the recording ends, outputs still on their way
 EXTRA_S = 90.0  # beyond the recording's own length: start-up, model loading
 
 
-def iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = w * h
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def match(recorded: DetectionsMsg, replayed: DetectionsMsg, threshold: float) -> tuple[list[float], int, int]:
     """Greedy one-to-one matching of same-class boxes, best IoU first: (IoUs of the pairs,
     recorded boxes left over, replayed boxes left over)."""
-    pairs = sorted(((iou(a.box_xyxy, b.box_xyxy), i, j) for i, a in enumerate(recorded.detections)
-                    for j, b in enumerate(replayed.detections) if a.class_id == b.class_id), reverse=True)
+    boxes = np.array([b.box_xyxy for b in replayed.detections], np.float64).reshape(-1, 4)
+    pairs = []
+    for i, a in enumerate(recorded.detections):
+        overlap = iou_one_to_many(np.asarray(a.box_xyxy, np.float64), boxes)
+        pairs += [(float(overlap[j]), i, j) for j, b in enumerate(replayed.detections) if a.class_id == b.class_id]
+    pairs.sort(reverse=True)
     used_a, used_b, ious = set(), set(), []
     for value, i, j in pairs:
         if value >= threshold and i not in used_a and j not in used_b:
