@@ -151,6 +151,9 @@ def test_a_file_killed_mid_write_reads_back_up_to_its_last_flushed_chunk(tmp_pat
     assert recording.truncated, "a killed writer leaves no summary: the reader must say the file ended early"
     assert [m.decoded["n"] for m in read] == list(range(len(read)))  # every message up to the tear, in order
     assert read, "the chunks flushed before the kill must read back"
+    torn = list(recording.truncated)
+    assert len(list(recording.messages())) == len(read) and recording.truncated == torn  # a second pass (the mcap
+    # driver's loop) reads the same and still counts one torn file, not one more per pass
     lost_s = (logged[-1][1] - read[-1].log_time_ns) / 1e9
     print(f"killed after {len(logged)} messages: {len(read)} read back, the last {lost_s:.2f} s lost "
           f"(flush_s = {flush_s})")

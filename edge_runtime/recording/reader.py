@@ -47,7 +47,7 @@ class Recording:
     """The files of one recording and what reading them found."""
 
     files: list[Path]
-    truncated: list[str] = field(default_factory=list)  # "<file>: <why>, after N messages"
+    truncated: list[str] = field(default_factory=list)  # of the last pass: "<file>: <why>, after N messages"
 
     @classmethod
     def at(cls, path: Path | str) -> "Recording":
@@ -67,6 +67,7 @@ class Recording:
         at its capture time: streams of different latency interleave a little out of time order)."""
         factory = DecoderFactory()
         decoders: dict[int, Callable[[bytes], Any]] = {}
+        self.truncated.clear()  # of this pass: a second pass over a torn file finds it once again
         for path in self.files:
             count = 0
             with open(path, "rb") as stream:
